@@ -1,0 +1,42 @@
+"""Environments: dm_control suite pixel tasks and a synthetic test task.
+
+Importing this package does not import ``mujoco`` or ``dm_control``: they are
+imported lazily after `ensure_gl_backend` has chosen ``MUJOCO_GL``.
+"""
+
+from __future__ import annotations
+
+from ambs_jax.envs.dmc import (
+    ACTION_REPEAT,
+    DEFAULT_ACTION_REPEAT,
+    DMCEnv,
+    GLBackendError,
+    UnknownTaskError,
+    ensure_gl_backend,
+    valid_tasks,
+)
+from ambs_jax.envs.synthetic import SyntheticEnv
+
+__all__ = [
+    "make_env",
+    "DMCEnv",
+    "SyntheticEnv",
+    "ACTION_REPEAT",
+    "DEFAULT_ACTION_REPEAT",
+    "valid_tasks",
+    "ensure_gl_backend",
+    "GLBackendError",
+    "UnknownTaskError",
+]
+
+
+def make_env(task: str, seed: int, action_repeat: int | None = None, **kw):
+    """`SyntheticEnv` for names starting with ``"synthetic"``, else `DMCEnv`.
+
+    Extra keyword arguments (``image_size``, ``frame_stack``, ``camera_id`` for
+    DMC; ``image_size``, ``frame_stack``, ``action_dim``, ``episode_agent_steps``
+    for synthetic) are passed on.
+    """
+    if task.startswith("synthetic"):
+        return SyntheticEnv(task=task, seed=seed, action_repeat=action_repeat, **kw)
+    return DMCEnv(task, seed, action_repeat=action_repeat, **kw)

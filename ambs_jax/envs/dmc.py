@@ -1,0 +1,409 @@
+"""DeepMind Control Suite pixel environments (host-side numpy code).
+
+`DMCEnv` wraps a `dm_control.suite` task into the pixel-based interface used by
+the AMBS agent:
+
+* observations are ``(image_size, image_size, 3 * frame_stack)`` uint8 arrays,
+  channels last, the oldest frame first (``obs[..., -3:]`` is the newest frame);
+* actions from the agent are always in ``[-1, 1]`` and are mapped affinely onto
+  the task's action bounds;
+* each agent step repeats the action ``action_repeat`` times and sums rewards.
+
+Frames are rendered with ``mujoco.Renderer`` (one per env and image size),
+which gives the same pixels as ``physics.render`` but is about 3x faster.
+
+Rendering needs an OpenGL backend chosen *before* ``mujoco`` / ``dm_control``
+are imported (both read ``MUJOCO_GL`` at import time). `ensure_gl_backend` does
+that, and this module imports ``mujoco`` and ``dm_control`` lazily, after it.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+import subprocess
+import sys
+import warnings
+from typing import Sequence
+
+import numpy as np
+
+__all__ = [
+    "ACTION_REPEAT",
+    "DEFAULT_ACTION_REPEAT",
+    "PAPER_TASKS",
+    "DMCEnv",
+    "GLBackendError",
+    "UnknownTaskError",
+    "ensure_gl_backend",
+    "map_action_to_bounds",
+    "split_task_name",
+    "valid_tasks",
+]
+
+# Action repeat per task, as in PlaNet / DrQ / DBC / AMBS.
+ACTION_REPEAT = {
+    "cartpole_swingup": 8,
+    "finger_spin": 2,
+    "cheetah_run": 4,
+    "walker_walk": 2,
+    "reacher_easy": 4,
+    "ball_in_cup_catch": 4,
+}
+
+# Default action repeat for any other suite task.  PlaNet (Hafner et al., 2019)
+# and DrQ (Kostrikov et al., 2020) use 2 for every task outside their tuned
+# list (walker, finger), so we follow that convention.
+DEFAULT_ACTION_REPEAT = 2
+
+# The six tasks of the paper, listed first in error messages / valid_tasks().
+PAPER_TASKS = tuple(ACTION_REPEAT)
+
+# Suite episodes are 1000 simulator (control) steps.  Used as our own time limit
+# for the few tasks whose time limit is infinite (lqr).
+SUITE_EPISODE_SIM_STEPS = 1000
+
+# Domains rendered from camera 2 instead of camera 0 (PlaNet / DrQ convention).
+_CAMERA_2_DOMAINS = ("quadruped",)
+
+# Bounds larger than this (or non-finite) are treated as "unbounded" in
+# `map_action_to_bounds` (e.g. lqr uses +-1e10).
+_UNBOUNDED = 1e6
+
+
+class GLBackendError(RuntimeError):
+    """No working OpenGL backend for MuJoCo offscreen rendering was found."""
+
+
+class UnknownTaskError(ValueError):
+    """The task name is not a dm_control suite task (``<domain>_<task>``)."""
+
+
+# --------------------------------------------------------------------------
+# OpenGL backend selection
+# --------------------------------------------------------------------------
+
+_DEFAULT_GL_CANDIDATES = ("egl", "osmesa")
+_GL_CACHE: dict[tuple[str, ...], str] = {}
+
+_GL_PROBE = """
+import mujoco
+model = mujoco.MjModel.from_xml_string(
+    '<mujoco><worldbody><light pos="0 0 3"/><geom type="sphere" size="0.1"/>'
+    '</worldbody></mujoco>')
+data = mujoco.MjData(model)
+mujoco.mj_forward(model, data)
+renderer = mujoco.Renderer(model, 8, 8)
+renderer.update_scene(data)
+pixels = renderer.render()
+assert pixels.shape == (8, 8, 3), pixels.shape
+renderer.close()
+print("ok")
+"""
+
+
+def _set_backend_env(backend: str) -> None:
+    os.environ["MUJOCO_GL"] = backend
+    if backend in ("egl", "osmesa"):
+        os.environ["PYOPENGL_PLATFORM"] = backend
+
+
+def ensure_gl_backend(candidates: Sequence[str] = _DEFAULT_GL_CANDIDATES, timeout_s: float = 120.0) -> str:
+    """Select a working headless OpenGL backend for MuJoCo and return its name.
+
+    If ``MUJOCO_GL`` is already set in ``os.environ`` it is respected as is.
+    Otherwise each candidate (default: ``"egl"``, then ``"osmesa"``) is tried in a
+    short subprocess that creates a tiny ``mujoco.Renderer`` and renders once;
+    the first that works is written to ``os.environ["MUJOCO_GL"]`` (and
+    ``PYOPENGL_PLATFORM``) and cached for the process.
+
+    Must be called before ``mujoco`` / ``dm_control`` are imported, since they
+    read ``MUJOCO_GL`` at import time.
+
+    Raises:
+      GLBackendError: if no candidate works; the message says what to install
+        and includes the stderr of the failed attempts.
+    """
+    preset = os.environ.get("MUJOCO_GL")
+    if preset:
+        return preset
+    key = tuple(candidates)
+    if key in _GL_CACHE:
+        _set_backend_env(_GL_CACHE[key])
+        return _GL_CACHE[key]
+
+    failures: list[str] = []
+    for backend in key:
+        env = dict(os.environ)
+        env["MUJOCO_GL"] = backend
+        if backend in ("egl", "osmesa"):
+            env["PYOPENGL_PLATFORM"] = backend
+        else:
+            env.pop("PYOPENGL_PLATFORM", None)
+        try:
+            proc = subprocess.run(
+                [sys.executable, "-c", _GL_PROBE],
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=timeout_s,
+            )
+        except subprocess.TimeoutExpired:
+            failures.append(f"--- MUJOCO_GL={backend}: timed out after {timeout_s:.0f} s")
+            continue
+        if proc.returncode == 0 and "ok" in proc.stdout:
+            if "mujoco" in sys.modules or "dm_control" in sys.modules:
+                warnings.warn(
+                    "mujoco/dm_control were imported before ensure_gl_backend() chose "
+                    f"MUJOCO_GL={backend!r}; they may already have picked another backend.",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+            _set_backend_env(backend)
+            _GL_CACHE[key] = backend
+            return backend
+        stderr = (proc.stderr or "").strip()
+        if len(stderr) > 2000:
+            stderr = "...\n" + stderr[-2000:]
+        failures.append(f"--- MUJOCO_GL={backend}: exit code {proc.returncode}\n{stderr}")
+
+    raise GLBackendError(
+        "No working OpenGL backend for MuJoCo offscreen rendering "
+        f"(tried MUJOCO_GL in {list(key)}).\n"
+        "Install one of:\n"
+        "  * EGL (preferred):  Debian/Ubuntu `apt-get install libegl1 libgl1` "
+        "(on NVIDIA GPU machines the driver's EGL library, libnvidia-egl / libEGL_nvidia, is used)\n"
+        "  * OSMesa (CPU):     Debian/Ubuntu `apt-get install libosmesa6`\n"
+        "or set MUJOCO_GL yourself (egl, osmesa or glfw) to skip this probe.\n"
+        "Failed attempts:\n" + "\n".join(failures)
+    )
+
+
+# --------------------------------------------------------------------------
+# Task names
+# --------------------------------------------------------------------------
+
+
+def _suite():
+    ensure_gl_backend()
+    from dm_control import suite  # noqa: PLC0415  (lazy: after the GL backend is set)
+
+    return suite
+
+
+def _task_table() -> dict[str, tuple[str, str]]:
+    table: dict[str, tuple[str, str]] = {}
+    for domain, task in _suite().ALL_TASKS:
+        table.setdefault(f"{domain}_{task}", (domain, task))
+    return table
+
+
+def valid_tasks(include_synthetic: bool = False) -> list[str]:
+    """Accepted task names: the six paper tasks first, then every other
+    ``dm_control.suite.ALL_TASKS`` entry as ``<domain>_<task>``.  With
+    ``include_synthetic`` also the synthetic test tasks accepted by `make_env`."""
+    names = list(PAPER_TASKS) + [n for n in _task_table() if n not in PAPER_TASKS]
+    if include_synthetic:
+        names += ["synthetic", "synthetic_short"]
+    return names
+
+
+def split_task_name(name: str) -> tuple[str, str]:
+    """``"ball_in_cup_catch" -> ("ball_in_cup", "catch")`` (domains may contain
+    underscores, so the split is found by matching the suite's task list)."""
+    table = _task_table()
+    if name in table:
+        return table[name]
+    names = valid_tasks()
+    close = difflib.get_close_matches(name, names, n=3, cutoff=0.5)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    if len(close) > 1:
+        hint += f" (other close matches: {', '.join(repr(c) for c in close[1:])})"
+    others = [n for n in names if n not in PAPER_TASKS]
+    raise UnknownTaskError(
+        f"Unknown task {name!r}.{hint}\n"
+        f"Paper tasks: {', '.join(PAPER_TASKS)}.\n"
+        "Every dm_control.suite.ALL_TASKS entry is accepted as '<domain>_<task>': "
+        f"{', '.join(others)}.\n"
+        "('synthetic*' names are accepted by make_env for rendering-free tests.)"
+    )
+
+
+# --------------------------------------------------------------------------
+# Actions
+# --------------------------------------------------------------------------
+
+
+def map_action_to_bounds(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Map an agent action in [-1, 1] affinely onto [low, high] and clip.
+
+    Dimensions whose bounds are non-finite or huge (> 1e6 in magnitude, e.g. lqr)
+    are treated as unbounded: the action is passed through (clipped to [-1, 1]).
+    """
+    a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+    low = np.broadcast_to(np.asarray(low, dtype=np.float64), a.shape)
+    high = np.broadcast_to(np.asarray(high, dtype=np.float64), a.shape)
+    bounded = np.isfinite(low) & np.isfinite(high) & (np.abs(low) < _UNBOUNDED) & (np.abs(high) < _UNBOUNDED)
+    lo = np.where(bounded, low, -1.0)
+    hi = np.where(bounded, high, 1.0)
+    out = lo + (a + 1.0) * 0.5 * (hi - lo)
+    return np.clip(out, lo, hi)
+
+
+# --------------------------------------------------------------------------
+# Environment
+# --------------------------------------------------------------------------
+
+
+class DMCEnv:
+    """A dm_control suite task with pixel observations, action repeat and frame stack.
+
+    Args:
+      task: ``"<domain>_<task>"``, e.g. ``"cheetah_run"``, ``"ball_in_cup_catch"``.
+      seed: seeds the task (``task_kwargs={"random": seed}``).
+      action_repeat: defaults to ``ACTION_REPEAT[task]`` or ``DEFAULT_ACTION_REPEAT``.
+      image_size: rendered frames are ``image_size x image_size`` RGB.
+      frame_stack: number of stacked frames (channels last, oldest first).
+      camera_id: defaults to 0 (2 for quadruped domains, as PlaNet/DrQ do).
+
+    ``done`` is the suite's time limit (``time_step.last()``): 1000 simulator
+    steps, i.e. ``ceil(1000 / action_repeat)`` agent steps.  After ``done`` call
+    `reset` before stepping again.
+    """
+
+    def __init__(
+        self,
+        task: str,
+        seed: int,
+        action_repeat: int | None = None,
+        image_size: int = 84,
+        frame_stack: int = 3,
+        camera_id: int | None = None,
+    ):
+        if frame_stack < 1:
+            raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
+        if image_size < 1:
+            raise ValueError(f"image_size must be >= 1, got {image_size}")
+        self.task = task
+        self.domain, self.task_name = split_task_name(task)  # also ensures the GL backend
+        suite = _suite()
+
+        self.seed = int(seed)
+        self.action_repeat = int(action_repeat if action_repeat is not None else ACTION_REPEAT.get(task, DEFAULT_ACTION_REPEAT))
+        if self.action_repeat < 1:
+            raise ValueError(f"action_repeat must be >= 1, got {self.action_repeat}")
+        self.image_size = int(image_size)
+        self.frame_stack = int(frame_stack)
+        if camera_id is None:
+            camera_id = 2 if self.domain in _CAMERA_2_DOMAINS else 0
+        self.camera_id = int(camera_id)
+
+        self._env = suite.load(self.domain, self.task_name, task_kwargs={"random": self.seed})
+        spec = self._env.action_spec()
+        self.action_dim = int(np.prod(spec.shape))
+        self._action_shape = tuple(spec.shape)
+        self._action_low = np.broadcast_to(np.asarray(spec.minimum, np.float64), spec.shape).reshape(-1)
+        self._action_high = np.broadcast_to(np.asarray(spec.maximum, np.float64), spec.shape).reshape(-1)
+        self._action_dtype = spec.dtype
+
+        step_limit = getattr(self._env, "_step_limit", SUITE_EPISODE_SIM_STEPS)
+        self._own_time_limit = not math.isfinite(step_limit)
+        sim_steps = SUITE_EPISODE_SIM_STEPS if self._own_time_limit else int(round(step_limit))
+        self.max_episode_agent_steps = int(math.ceil(sim_steps / self.action_repeat))
+
+        self.frame_shape = (self.image_size, self.image_size, 3)
+        self.observation_shape = (self.image_size, self.image_size, 3 * self.frame_stack)
+        self._stack = np.zeros(self.observation_shape, dtype=np.uint8)
+        self._renderers: dict[int, object] = {}
+        self._agent_steps = 0
+        self._needs_reset = True
+
+    # -- rendering ----------------------------------------------------------
+
+    @property
+    def physics(self):
+        return self._env.physics
+
+    def _renderer(self, size: int):
+        r = self._renderers.get(size)
+        if r is None:
+            import mujoco  # noqa: PLC0415  (lazy: after the GL backend is set)
+
+            r = mujoco.Renderer(self._env.physics.model.ptr, size, size)
+            self._renderers[size] = r
+        return r
+
+    def render(self, size: int = 84) -> np.ndarray:
+        """Current frame as a ``(size, size, 3)`` uint8 array (camera `camera_id`)."""
+        r = self._renderer(int(size))
+        r.update_scene(self._env.physics.data.ptr, camera=self.camera_id)
+        return r.render()
+
+    # -- dm_env-like API ----------------------------------------------------
+
+    def reset(self) -> np.ndarray:
+        self._env.reset()
+        self._agent_steps = 0
+        self._needs_reset = False
+        frame = self.render(self.image_size)
+        self._stack = np.tile(frame, (1, 1, self.frame_stack))
+        return self._stack
+
+    def _validate_action(self, action) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (self.action_dim,) and a.shape != self._action_shape:
+            raise ValueError(
+                f"{self.task}: action must have shape ({self.action_dim},), got {a.shape}"
+            )
+        a = a.reshape(-1)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{self.task}: action contains non-finite values: {a}")
+        return a
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool]:
+        if self._needs_reset:
+            raise RuntimeError(f"{self.task}: call reset() before step() (at start or after done)")
+        a = self._validate_action(action)
+        env_action = map_action_to_bounds(a, self._action_low, self._action_high)
+        env_action = env_action.reshape(self._action_shape).astype(self._action_dtype, copy=False)
+
+        reward = 0.0
+        done = False
+        for _ in range(self.action_repeat):
+            ts = self._env.step(env_action)
+            reward += float(ts.reward) if ts.reward is not None else 0.0
+            if ts.last():
+                done = True
+                break
+        self._agent_steps += 1
+        if self._own_time_limit and self._agent_steps >= self.max_episode_agent_steps:
+            done = True
+        if done:
+            self._needs_reset = True
+
+        frame = self.render(self.image_size)
+        # A fresh buffer per step: the returned obs is never mutated afterwards.
+        stack = np.empty(self.observation_shape, dtype=np.uint8)
+        stack[..., :-3] = self._stack[..., 3:]
+        stack[..., -3:] = frame
+        self._stack = stack
+        return stack, reward, done
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            try:
+                r.close()
+            except Exception:  # noqa: BLE001  best effort at shutdown
+                pass
+        self._renderers.clear()
+        try:
+            self._env.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def __repr__(self) -> str:
+        return (
+            f"DMCEnv(task={self.task!r}, seed={self.seed}, action_repeat={self.action_repeat}, "
+            f"image_size={self.image_size}, frame_stack={self.frame_stack}, camera_id={self.camera_id})"
+        )

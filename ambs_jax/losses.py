@@ -1,0 +1,218 @@
+"""Every loss of SAC + AMBS, one function each: `(params, ...) -> (loss, aux)`.
+
+    critic_target        SPEC §3.2 / paper eq. 12-13   y = r + gamma * mean_views[min Q_bar(n, a') - alpha log pi(a'|n)]
+    critic_loss          SPEC §3.2 / paper eq. 12      Q1, Q2 on both views of s against y
+    representation_loss  SPEC §1, §3.3 / paper eq. 9   the meta-learner regression l(Theta), both loss forms
+    model_loss           SPEC §1 / paper eq. 14        P-hat's likelihood-style loss (+ reward decoder, official)
+    actor_loss           SPEC §3.4 / paper eq. 10      alpha log pi - min(Q1, Q2), critic encoder stopped
+    alpha_loss           SPEC §3.4 / paper eq. 11      alpha * stop(-log pi - H_bar)
+
+`nets` is the `Networks` bundle of `ambs_jax.learner` (Flax modules; no parameters inside).
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from ambs_jax import bisim
+from ambs_jax.networks import adaptive_weight, weighted_embedding
+
+sg = jax.lax.stop_gradient
+
+
+# ----------------------------------------------------------------------------------------------------------
+# policy helpers
+# ----------------------------------------------------------------------------------------------------------
+def squashed_gaussian(mean, log_std, key):
+    """Sample a = tanh(u), u ~ N(mean, exp(log_std)); log-prob with the tanh correction (B, A) -> (B, A), (B,)."""
+    noise = jax.random.normal(key, mean.shape, mean.dtype)
+    u = mean + noise * jnp.exp(log_std)
+    a = jnp.tanh(u)
+    log_prob = jnp.sum(-0.5 * jnp.square(noise) - log_std, axis=-1) - 0.5 * math.log(2 * math.pi) * mean.shape[-1]
+    log_prob = log_prob - jnp.sum(jnp.log(jax.nn.relu(1.0 - jnp.square(a)) + 1e-6), axis=-1)
+    return a, log_prob
+
+
+def policy(nets, actor_params, conv, key):
+    """Stochastic action and its log-prob from conv features (B, F)."""
+    mean, log_std = nets.actor.apply(actor_params, conv)
+    return squashed_gaussian(mean, log_std, key)
+
+
+def encode(nets, enc_params, obs):
+    """Online or target encoder: uint8 obs (N, H, W, C) -> (conv (N, F), h (N, 100))."""
+    conv = nets.trunk.apply(enc_params["trunk"], obs)
+    return conv, nets.head.apply(enc_params["head"], conv)
+
+
+def critic_input(h, eta, reward_dim):
+    """The c-weighted critic input [(1 - c) phi_r, c phi_d] and c."""
+    c = adaptive_weight(eta)
+    return weighted_embedding(h, c, reward_dim), c
+
+
+def _flat(views):
+    """(V, B, ...) -> (V * B, ...)."""
+    return views.reshape((-1,) + views.shape[2:])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# critic
+# ----------------------------------------------------------------------------------------------------------
+def critic_target(nets, cfg, enc_params, target_enc, target_q, actor_params, log_alpha, next_views, reward, key):
+    """Soft Bellman target y (B,), no gradient. next_views: (V, B, H, W, C) uint8 views of s'.
+
+    a' ~ pi(.|n) uses the ONLINE conv trunk (the actor shares the critic's trunk); Q_bar uses the target
+    encoder (conv, head, eta) and the target Q heads. The target is averaged over the V views.
+    """
+    v, b = next_views.shape[:2]
+    flat = _flat(next_views)
+    conv_online = nets.trunk.apply(enc_params["trunk"], flat)
+    next_action, next_log_prob = policy(nets, actor_params, conv_online, key)
+    _, h_bar = encode(nets, target_enc, flat)
+    z_bar, _ = critic_input(h_bar, target_enc["eta"], cfg.reward_dim)
+    q_bar = jnp.min(nets.critic.apply(target_q, z_bar, next_action), axis=0)
+    value = q_bar - jnp.exp(log_alpha) * next_log_prob
+    value = jnp.mean(value.reshape(v, b), axis=0)
+    return sg(reward + cfg.discount * value)
+
+
+def critic_loss(critic_params, nets, cfg, obs_views, action, target):
+    """Double-Q regression on every view of s, buffer action. critic_params = {"encoder", "q"}.
+
+    loss = 1/2 [MSE(Q1, y) + MSE(Q2, y)], each MSE over all V * B rows (as the released code: the views are
+    concatenated into one batch; paper eq. 12's 1/2 (Q - y)^2 with the views averaged).
+    Gradients reach the conv trunk, the Dense+LN head, eta and both Q heads.
+    """
+    v, b = obs_views.shape[:2]
+    enc = critic_params["encoder"]
+    _, h = encode(nets, enc, _flat(obs_views))
+    z, c = critic_input(h, enc["eta"], cfg.reward_dim)
+    q = nets.critic.apply(critic_params["q"], z, jnp.tile(action, (v, 1)))  # (2, V * B)
+    err = q - jnp.tile(target, v)[None]
+    loss = 0.5 * jnp.sum(jnp.mean(jnp.square(err), axis=-1))
+    return loss, {"critic_loss": loss, "q1": jnp.mean(q[0]), "q2": jnp.mean(q[1]), "c": c}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# representation: meta-learners f_r, f_d and the dynamics model P-hat
+# ----------------------------------------------------------------------------------------------------------
+def representation_loss(
+    rep_params, nets, cfg, eta, actor_params, obs_views, next_obs, action, reward, perm, key
+):
+    """0.5 * l(Theta) + 0.01 * model loss (official) or l(Theta) + model loss (paper); one backward pass.
+
+    rep_params = {"encoder": {"trunk", "head"}, "model": {"f_r", "f_d", "dyn", "decoder"}}
+    obs_views: (2, B, H, W, C) views v1, v2 of s;  next_obs: (B, H, W, C) view n1 of s';  perm: (B,) the j's.
+
+    Targets are under stop-gradient; c = softmax(eta)[1] is stopped (eta is not an argument of the gradient).
+    l(Theta) terms (i = batch order, j = perm):
+        (1-c) [f_r(phi_r(s_i^1), phi_r(s_j^1)) - R_ij]^2 + c [f_d(phi_d(s_i^1), phi_d(s_j^1)) - D_ij]^2
+      + (1-c) [f_r(x_j, phi_r(s_i^2)) - R_ij]^2          + c [f_d(y_j, phi_d(s_i^2)) - D_ij]^2
+    with (x_j, y_j) = phi(s_j^2) in the paper form and phi(s_j^1) in the official form. In the official form each
+    f is squared and the weight multiplies inside the square: (c f - c target)^2, and the reduction is the
+    released code's: 1/2 mean over the 2B pairs of the reward terms + 1/2 mean over the 2B pairs of the dynamics
+    terms (= 1/4 of the per-sample sum of the four terms). The paper form is the plain batch mean of eq. 9.
+    """
+    form = cfg.loss_form
+    rd = cfg.reward_dim
+    enc, model = rep_params["encoder"], rep_params["model"]
+    c = sg(adaptive_weight(eta))
+    w_r, w_d = 1.0 - c, c
+
+    b = obs_views.shape[1]
+    conv, h = encode(nets, enc, _flat(obs_views))
+    conv1 = conv[:b]
+    h1, h2 = h[:b], h[b:]
+    zr1, zd1, zr2, zd2 = h1[:, :rd], h1[:, rd:], h2[:, :rd], h2[:, rd:]
+
+    # --- targets (stopped) -------------------------------------------------------------------------------
+    if form == "official":
+        mean, _ = nets.actor.apply(actor_params, sg(conv1))
+        target_action = sg(jnp.tanh(mean))  # the policy's deterministic action at s_i
+    else:
+        target_action = action  # the buffer action a_i
+    mu, sigma = nets.dyn.apply(model["dyn"], sg(zd1), target_action)
+    r_target = sg(bisim.reward_target(reward, reward[perm], form))
+    d_target = sg(bisim.dynamics_target(mu, sigma, mu[perm], sigma[perm], form, cfg.discount))
+
+    # --- meta-learner predictions ----------------------------------------------------------------------
+    fr1 = nets.f_r.apply(model["f_r"], zr1, zr1[perm])
+    fd1 = nets.f_d.apply(model["f_d"], zd1, zd1[perm])
+    if form == "official":
+        xr, xd = zr1[perm], zd1[perm]
+    else:
+        xr, xd = zr2[perm], zd2[perm]
+    fr2 = nets.f_r.apply(model["f_r"], xr, zr2)
+    fd2 = nets.f_d.apply(model["f_d"], xd, zd2)
+
+    if form == "official":
+        fr1, fd1, fr2, fd2 = (jnp.square(f) for f in (fr1, fd1, fr2, fd2))
+        sq = lambda w, f, t: jnp.square(w * f - w * t)  # noqa: E731
+    else:
+        sq = lambda w, f, t: w * jnp.square(f - t)  # noqa: E731
+    per_sample = sq(w_r, fr1, r_target) + sq(w_d, fd1, d_target) + sq(w_r, fr2, r_target) + sq(w_d, fd2, d_target)
+    rep = jnp.mean(per_sample) * (0.25 if form == "official" else 1.0)
+
+    # --- dynamics model (+ reward decoder in the official form) -------------------------------------------
+    _, h_next = encode(nets, enc, next_obs)
+    next_latent = sg(h_next[:, rd:])  # phi_d(s'^1), online encoder, stopped
+    m_loss, m_aux = model_loss(model, nets, cfg, zd1 if form == "official" else sg(zd1), action, next_latent, reward, key)
+
+    if form == "official":
+        total = cfg.representation_weight * rep + cfg.model_weight * m_loss
+    else:
+        total = rep + m_loss
+    aux = {
+        "representation_loss": rep,
+        "reward_target": jnp.mean(r_target),
+        "dynamics_target": jnp.mean(d_target),
+        "f_r": 0.5 * jnp.mean(fr1 + fr2),
+        "f_d": 0.5 * jnp.mean(fd1 + fd2),
+        "phi_r_norm": jnp.mean(jnp.linalg.norm(h1[:, :rd], axis=-1)),
+        "phi_d_norm": jnp.mean(jnp.linalg.norm(h1[:, rd:], axis=-1)),
+        **m_aux,
+    }
+    return total, aux
+
+
+def model_loss(model_params, nets, cfg, latent, action, next_latent, reward, key):
+    """Dynamics-model loss given phi_d(s) (B, 50), a (B, A) and the stopped target phi_d(s') (B, 50).
+
+    paper (eq. 14):  mean[((phi_d(s') - mu) / (2 sigma))^2]
+    official:        mean[0.5 ((phi_d(s') - mu) / (2 sigma))^2 + log sigma] + MSE(decoder(z), r),  z ~ P-hat
+                     (reparameterised sample; the released code halves mu and the target before dividing by sigma)
+    """
+    mu, sigma = nets.dyn.apply(model_params["dyn"], latent, action)
+    if cfg.loss_form == "paper":
+        loss = jnp.mean(jnp.square((next_latent - mu) / (2.0 * sigma)))
+        return loss, {"model_loss": loss, "model_sigma": jnp.mean(sigma)}
+    diff = (mu - next_latent) / (2.0 * sigma)
+    transition = jnp.mean(0.5 * jnp.square(diff) + jnp.log(sigma))
+    sample = mu + sigma * jax.random.normal(key, mu.shape, mu.dtype)
+    decoded = nets.decoder.apply(model_params["decoder"], sample)
+    reward_mse = jnp.mean(jnp.square(decoded - reward))
+    loss = transition + reward_mse
+    return loss, {"model_loss": loss, "transition_loss": transition, "reward_decoder_loss": reward_mse,
+                  "model_sigma": jnp.mean(sigma)}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# actor and temperature
+# ----------------------------------------------------------------------------------------------------------
+def actor_loss(actor_params, nets, cfg, conv, z_critic, q_params, log_alpha, key):
+    """mean(alpha log pi(a|s) - min(Q1, Q2)(s, a)), a ~ pi; conv features and the critic's input are stopped,
+    only the actor's own parameters get gradients (alpha stopped too)."""
+    action, log_prob = policy(nets, actor_params, sg(conv), key)
+    q = jnp.min(nets.critic.apply(q_params, sg(z_critic), action), axis=0)
+    alpha = sg(jnp.exp(log_alpha))
+    loss = jnp.mean(alpha * log_prob - q)
+    return loss, {"actor_loss": loss, "log_prob": log_prob, "entropy": -jnp.mean(log_prob)}
+
+
+def alpha_loss(log_alpha, log_prob, target_entropy):
+    """Temperature loss on log alpha: mean(alpha * stop(-log pi - H_bar))."""
+    loss = jnp.mean(jnp.exp(log_alpha) * sg(-log_prob - target_entropy))
+    return loss, {"alpha_loss": loss}
