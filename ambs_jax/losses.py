@@ -120,33 +120,51 @@ def representation_loss(
     rd = cfg.reward_dim
     enc, model = rep_params["encoder"], rep_params["model"]
     c = sg(adaptive_weight(eta))
-    w_r, w_d = 1.0 - c, c
 
     b = obs_views.shape[1]
     conv, h = encode(nets, enc, _flat(obs_views))
-    conv1 = conv[:b]
     h1, h2 = h[:b], h[b:]
-    zr1, zd1, zr2, zd2 = h1[:, :rd], h1[:, rd:], h2[:, :rd], h2[:, rd:]
-
-    # --- targets (stopped) -------------------------------------------------------------------------------
     if form == "official":
-        mean, _ = nets.actor.apply(actor_params, sg(conv1))
-        target_action = sg(jnp.tanh(mean))  # the policy's deterministic action at s_i
+        mean, _ = nets.actor.apply(actor_params, sg(conv[:b]))
+        target_action = sg(jnp.tanh(mean))  # the policy's deterministic action at s_i (view 1)
     else:
         target_action = action  # the buffer action a_i
-    mu, sigma = nets.dyn.apply(model["dyn"], sg(zd1), target_action)
+    rep, aux = meta_learner_loss(model, nets, cfg, c, h1, h2, perm, reward, target_action)
+
+    _, h_next = encode(nets, enc, next_obs)
+    next_latent = sg(h_next[:, rd:])  # phi_d(s'^1): online encoder, stopped
+    zd1 = h1[:, rd:]
+    m_loss, m_aux = model_loss(model, nets, cfg, zd1 if form == "official" else sg(zd1), action, next_latent,
+                               reward, key)
+    if form == "official":
+        total = cfg.representation_weight * rep + cfg.model_weight * m_loss
+    else:
+        total = rep + m_loss
+    return total, {**aux, **m_aux}
+
+
+def meta_learner_loss(model_params, nets, cfg, c, h1, h2, perm, reward, target_action):
+    """l(Theta) of eq. 9 from the embeddings h1 = phi(s^1), h2 = phi(s^2) (B, 100) and the weight c (stopped).
+
+    The dynamics target uses P-hat(phi_d(s_i^1), target_action_i) under stop-gradient.
+    """
+    form = cfg.loss_form
+    rd = cfg.reward_dim
+    w_r, w_d = 1.0 - c, c
+    zr1, zd1, zr2, zd2 = h1[:, :rd], h1[:, rd:], h2[:, :rd], h2[:, rd:]
+
+    mu, sigma = nets.dyn.apply(model_params["dyn"], sg(zd1), sg(target_action))
     r_target = sg(bisim.reward_target(reward, reward[perm], form))
     d_target = sg(bisim.dynamics_target(mu, sigma, mu[perm], sigma[perm], form, cfg.discount))
 
-    # --- meta-learner predictions ----------------------------------------------------------------------
-    fr1 = nets.f_r.apply(model["f_r"], zr1, zr1[perm])
-    fd1 = nets.f_d.apply(model["f_d"], zd1, zd1[perm])
+    fr1 = nets.f_r.apply(model_params["f_r"], zr1, zr1[perm])
+    fd1 = nets.f_d.apply(model_params["f_d"], zd1, zd1[perm])
     if form == "official":
         xr, xd = zr1[perm], zd1[perm]
     else:
         xr, xd = zr2[perm], zd2[perm]
-    fr2 = nets.f_r.apply(model["f_r"], xr, zr2)
-    fd2 = nets.f_d.apply(model["f_d"], xd, zd2)
+    fr2 = nets.f_r.apply(model_params["f_r"], xr, zr2)
+    fd2 = nets.f_d.apply(model_params["f_d"], xd, zd2)
 
     if form == "official":
         fr1, fd1, fr2, fd2 = (jnp.square(f) for f in (fr1, fd1, fr2, fd2))
@@ -155,27 +173,16 @@ def representation_loss(
         sq = lambda w, f, t: w * jnp.square(f - t)  # noqa: E731
     per_sample = sq(w_r, fr1, r_target) + sq(w_d, fd1, d_target) + sq(w_r, fr2, r_target) + sq(w_d, fd2, d_target)
     rep = jnp.mean(per_sample) * (0.25 if form == "official" else 1.0)
-
-    # --- dynamics model (+ reward decoder in the official form) -------------------------------------------
-    _, h_next = encode(nets, enc, next_obs)
-    next_latent = sg(h_next[:, rd:])  # phi_d(s'^1), online encoder, stopped
-    m_loss, m_aux = model_loss(model, nets, cfg, zd1 if form == "official" else sg(zd1), action, next_latent, reward, key)
-
-    if form == "official":
-        total = cfg.representation_weight * rep + cfg.model_weight * m_loss
-    else:
-        total = rep + m_loss
     aux = {
         "representation_loss": rep,
         "reward_target": jnp.mean(r_target),
         "dynamics_target": jnp.mean(d_target),
         "f_r": 0.5 * jnp.mean(fr1 + fr2),
         "f_d": 0.5 * jnp.mean(fd1 + fd2),
-        "phi_r_norm": jnp.mean(jnp.linalg.norm(h1[:, :rd], axis=-1)),
-        "phi_d_norm": jnp.mean(jnp.linalg.norm(h1[:, rd:], axis=-1)),
-        **m_aux,
+        "phi_r_norm": jnp.mean(jnp.linalg.norm(zr1, axis=-1)),
+        "phi_d_norm": jnp.mean(jnp.linalg.norm(zd1, axis=-1)),
     }
-    return total, aux
+    return rep, aux
 
 
 def model_loss(model_params, nets, cfg, latent, action, next_latent, reward, key):

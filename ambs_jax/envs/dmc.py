@@ -315,7 +315,7 @@ class DMCEnv:
         self.frame_shape = (self.image_size, self.image_size, 3)
         self.observation_shape = (self.image_size, self.image_size, 3 * self.frame_stack)
         self._stack = np.zeros(self.observation_shape, dtype=np.uint8)
-        self._renderers: dict[int, object] = {}
+        self._renderers: dict[int, tuple] = {}  # size -> (MjModel, mujoco.Renderer)
         self._agent_steps = 0
         self._needs_reset = True
 
@@ -326,13 +326,16 @@ class DMCEnv:
         return self._env.physics
 
     def _renderer(self, size: int):
-        r = self._renderers.get(size)
-        if r is None:
+        model = self._env.physics.model.ptr
+        entry = self._renderers.get(size)
+        if entry is None or entry[0] is not model:  # (re)create if the physics was rebuilt
             import mujoco  # noqa: PLC0415  (lazy: after the GL backend is set)
 
-            r = mujoco.Renderer(self._env.physics.model.ptr, size, size)
-            self._renderers[size] = r
-        return r
+            if entry is not None:
+                entry[1].close()
+            entry = (model, mujoco.Renderer(model, size, size))
+            self._renderers[size] = entry
+        return entry[1]
 
     def render(self, size: int = 84) -> np.ndarray:
         """Current frame as a ``(size, size, 3)`` uint8 array (camera `camera_id`)."""
@@ -347,8 +350,11 @@ class DMCEnv:
         self._agent_steps = 0
         self._needs_reset = False
         frame = self.render(self.image_size)
-        self._stack = np.tile(frame, (1, 1, self.frame_stack))
-        return self._stack
+        stack = np.empty(self.observation_shape, dtype=np.uint8)
+        for i in range(self.frame_stack):
+            stack[..., 3 * i : 3 * i + 3] = frame
+        self._stack = stack
+        return stack
 
     def _validate_action(self, action) -> np.ndarray:
         a = np.asarray(action, dtype=np.float64)
@@ -391,7 +397,7 @@ class DMCEnv:
         return stack, reward, done
 
     def close(self) -> None:
-        for r in self._renderers.values():
+        for _, r in self._renderers.values():
             try:
                 r.close()
             except Exception:  # noqa: BLE001  best effort at shutdown

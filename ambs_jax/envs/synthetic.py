@@ -125,10 +125,12 @@ class SyntheticEnv:
         c = float(x[2])
         colour = np.array([120.0 + 120.0 * c, 190.0 - 60.0 * c, 120.0 - 100.0 * c], dtype=np.float32)
         img = background + mask[None] * (colour[:, None, None] - background)  # (3, size, size)
+        # (size, size, 3) view of a planar buffer (not C-contiguous; cheap to cast)
         return img.transpose(1, 2, 0).astype(np.uint8)
 
     def render(self, size: int = 84) -> np.ndarray:
-        return self._frame(int(size))
+        """Current frame as a C-contiguous ``(size, size, 3)`` uint8 array."""
+        return np.ascontiguousarray(self._frame(int(size)))
 
     # -- dm_env-like API ----------------------------------------------------
 
@@ -137,8 +139,11 @@ class SyntheticEnv:
         self._agent_steps = 0
         self._needs_reset = False
         frame = self._frame(self.image_size)
-        self._stack = np.tile(frame, (1, 1, self.frame_stack))
-        return self._stack
+        stack = np.empty(self.observation_shape, dtype=np.uint8)
+        for i in range(self.frame_stack):
+            stack[..., 3 * i : 3 * i + 3] = frame
+        self._stack = stack
+        return stack
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool]:
         if self._needs_reset:

@@ -1,0 +1,187 @@
+"""A replay buffer that lives on the accelerator and stores every frame once.
+
+Layout (N = capacity transitions, k = frame stack, E = episode slots):
+    frames        (N, H, W, 3) uint8   the frame AFTER transition g, at slot g % N
+    first_frames  (E, H, W, 3) uint8   the reset frame of episode e, at slot e % E
+    action (N, A) float32, reward (N,) float32, episode (N,) int32, t (N,) int32 (step within its episode)
+
+An episode's frames are f_0 (reset, in first_frames) and f_1 .. f_L (in frames). Transition t of an episode
+has obs = [f_{t-k+1}, .., f_t] and next obs = [f_{t-k+2}, .., f_{t+1}], indices clamped at 0 so a stack never
+reaches into the previous episode (the first frame is repeated, as the environment's frame stack does at
+reset). Channels are oldest first. Every stored transition except the k oldest of a full ring (whose frames
+were overwritten) is a valid sample, so sampling is an exact uniform draw, no rejection.
+
+Memory: N * H * W * 3 bytes of frames (21.2 GB at N = 1e6, 84 x 84) plus E = N // min_episode_length + k + 2
+reset frames, against ~85 GB for the released code's 12-channel slots.
+
+All functions are pure; `insert*` are jitted with the buffer donated (in-place on the device).
+"""
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ambs_jax.learner import Batch
+
+
+class ReplayBuffer(struct.PyTreeNode):
+    frames: jax.Array
+    first_frames: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    episode: jax.Array
+    t: jax.Array
+    count: jax.Array  # transitions inserted so far (int32)
+    episodes: jax.Array  # episodes started so far (int32)
+    cur_t: jax.Array  # step index of the next transition within the current episode
+    frame_stack: int = struct.field(pytree_node=False)
+
+    @property
+    def capacity(self) -> int:
+        return self.frames.shape[0]
+
+    @property
+    def size(self):
+        return jnp.minimum(self.count, self.capacity)
+
+
+def nbytes(capacity: int, frame_shape: tuple, action_dim: int, min_episode_length: int, frame_stack: int = 3) -> int:
+    """Bytes the buffer will take on the device."""
+    frame = int(np.prod(frame_shape))
+    e = episode_slots(capacity, min_episode_length, frame_stack)
+    return capacity * (frame + 4 * action_dim + 4 + 4 + 4) + e * frame
+
+
+def episode_slots(capacity: int, min_episode_length: int, frame_stack: int) -> int:
+    return capacity // max(1, min_episode_length) + frame_stack + 2
+
+
+def available_bytes(device=None) -> int | None:
+    """Free memory of the device that will hold the buffer (host RAM for the CPU backend)."""
+    device = device or jax.devices()[0]
+    stats = None
+    try:
+        stats = device.memory_stats()
+    except Exception:  # noqa: BLE001  (some backends do not implement it)
+        stats = None
+    if stats and "bytes_limit" in stats:
+        return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))
+    try:
+        import psutil
+
+        return int(psutil.virtual_memory().available)
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def init(
+    capacity: int,
+    frame_shape: tuple,
+    action_dim: int,
+    min_episode_length: int,
+    frame_stack: int = 3,
+    check_memory: bool = True,
+    memory_fraction: float = 0.8,
+    verbose: bool = False,
+) -> ReplayBuffer:
+    """An empty buffer. frame_shape = (H, W, 3): ONE frame, not the stack.
+
+    `min_episode_length` (agent steps) sizes the ring of reset frames: episodes shorter than it are not
+    supported (dm-control episodes all have ceil(1000 / action_repeat) steps).
+    Raises MemoryError, with a capacity that fits, when the buffer would exceed `memory_fraction` of the
+    device's free memory.
+    """
+    if capacity < frame_stack + 2:
+        raise ValueError(f"replay capacity {capacity} is too small: it must be at least {frame_stack + 2}")
+    need = nbytes(capacity, frame_shape, action_dim, min_episode_length, frame_stack)
+    if verbose:
+        print(f"[replay] capacity {capacity:,} transitions -> {need / 2**30:.2f} GiB on {jax.devices()[0].platform}")
+    if check_memory:
+        free = available_bytes()
+        if free is not None and need > memory_fraction * free:
+            per = need / capacity
+            fits = int(memory_fraction * free / per) // 1000 * 1000
+            raise MemoryError(
+                f"the replay buffer needs {need / 2**30:.1f} GiB at capacity {capacity:,}, but only "
+                f"{free / 2**30:.1f} GiB is free on {jax.devices()[0]}; pass a capacity of at most {fits:,} "
+                f"(e.g. --capacity {fits})"
+            )
+    e = episode_slots(capacity, min_episode_length, frame_stack)
+    return ReplayBuffer(
+        frames=jnp.zeros((capacity,) + tuple(frame_shape), jnp.uint8),
+        first_frames=jnp.zeros((e,) + tuple(frame_shape), jnp.uint8),
+        action=jnp.zeros((capacity, action_dim), jnp.float32),
+        reward=jnp.zeros((capacity,), jnp.float32),
+        episode=jnp.zeros((capacity,), jnp.int32),
+        t=jnp.zeros((capacity,), jnp.int32),
+        count=jnp.zeros((), jnp.int32),
+        episodes=jnp.zeros((), jnp.int32),
+        cur_t=jnp.zeros((), jnp.int32),
+        frame_stack=frame_stack,
+    )
+
+
+def _start_episode(buf: ReplayBuffer, first_frame) -> ReplayBuffer:
+    slot = buf.episodes % buf.first_frames.shape[0]
+    return buf.replace(
+        first_frames=buf.first_frames.at[slot].set(first_frame.astype(jnp.uint8)),
+        episodes=buf.episodes + 1,
+        cur_t=jnp.zeros((), jnp.int32),
+    )
+
+
+def _add(buf: ReplayBuffer, action, reward, next_frame) -> ReplayBuffer:
+    k = buf.count % buf.capacity
+    return buf.replace(
+        frames=buf.frames.at[k].set(next_frame.astype(jnp.uint8)),
+        action=buf.action.at[k].set(action.astype(jnp.float32)),
+        reward=buf.reward.at[k].set(jnp.asarray(reward, jnp.float32)),
+        episode=buf.episode.at[k].set(buf.episodes - 1),
+        t=buf.t.at[k].set(buf.cur_t),
+        count=buf.count + 1,
+        cur_t=buf.cur_t + 1,
+    )
+
+
+start_episode = jax.jit(_start_episode, donate_argnums=0)
+start_episode.__doc__ = "start_episode(buf, first_frame (H, W, 3)) -> buf: a new episode begins with this reset frame."
+add = jax.jit(_add, donate_argnums=0)
+add.__doc__ = "add(buf, action (A,), reward (), next_frame (H, W, 3)) -> buf: one transition of the current episode."
+
+
+def sample_range(buf: ReplayBuffer):
+    """[lo, hi) of absolute transition indices that are valid samples."""
+    hi = buf.count
+    lo = jnp.where(buf.count > buf.capacity, buf.count - buf.capacity + buf.frame_stack, 0)
+    return lo, hi
+
+
+def gather(buf: ReplayBuffer, index) -> Batch:
+    """The transitions at absolute indices `index` (B,) int32 -> Batch with (B, H, W, 3k) obs / next obs."""
+    k = buf.frame_stack
+    slot = index % buf.capacity
+    t = buf.t[slot]
+    ep = buf.episode[slot]
+    m = t[:, None] + jnp.arange(-k + 1, 2, dtype=jnp.int32)[None]  # (B, k + 1) in-episode frame numbers
+    m = jnp.maximum(m, 0)
+    main = (index[:, None] - t[:, None] + m - 1) % buf.capacity
+    from_main = buf.frames[main]  # (B, k + 1, H, W, 3)
+    first = buf.first_frames[ep % buf.first_frames.shape[0]]  # (B, H, W, 3)
+    seq = jnp.where((m == 0)[:, :, None, None, None], first[:, None], from_main)
+    b, _, h, w, c = seq.shape
+    stack = lambda s: jnp.moveaxis(s, 1, 3).reshape(b, h, w, k * c)  # noqa: E731  oldest frame first
+    return Batch(obs=stack(seq[:, :k]), action=buf.action[slot], reward=buf.reward[slot], next_obs=stack(seq[:, 1:]))
+
+
+def sample(buf: ReplayBuffer, key, batch_size: int) -> Batch:
+    """A uniform batch of valid transitions (jittable; call inside the update's jit)."""
+    lo, hi = sample_range(buf)
+    index = jax.random.randint(key, (batch_size,), lo, hi, dtype=jnp.int32)
+    return gather(buf, index)
+
+
+sample_jit = jax.jit(sample, static_argnames="batch_size")
