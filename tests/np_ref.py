@@ -1,0 +1,130 @@
+"""Float64 NumPy re-implementations of the networks and losses, written from SPEC §1-§3 (test references)."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def f64(tree):
+    import jax
+
+    return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), tree)
+
+
+def dense(p, x):
+    return x @ p["kernel"] + p["bias"]
+
+
+def layer_norm(p, x, eps=1e-5):
+    mu = x.mean(-1, keepdims=True)
+    var = ((x - mu) ** 2).mean(-1, keepdims=True)
+    return (x - mu) / np.sqrt(var + eps) * p["scale"] + p["bias"]
+
+
+relu = lambda x: np.maximum(x, 0.0)  # noqa: E731
+sigmoid = lambda x: 1.0 / (1.0 + np.exp(-x))  # noqa: E731
+
+
+def conv_valid(x, kernel, bias, stride):
+    """x (B, H, W, Ci), kernel (3, 3, Ci, Co) HWIO, VALID padding."""
+    kh, kw = kernel.shape[:2]
+    win = np.lib.stride_tricks.sliding_window_view(x, (kh, kw), axis=(1, 2))  # (B, H', W', Ci, kh, kw)
+    win = win[:, ::stride, ::stride]
+    return np.einsum("bhwcij,ijco->bhwo", win, kernel) + bias
+
+
+def trunk(p, obs):
+    x = obs.astype(np.float64) / 255.0
+    n = len(p["params"])
+    for i in range(n):
+        q = p["params"][f"Conv_{i}"]
+        x = relu(conv_valid(x, q["kernel"], q["bias"], 2 if i == 0 else 1))
+    return x.reshape(x.shape[0], -1)
+
+
+def head(p, conv):
+    q = p["params"]
+    return layer_norm(q["LayerNorm_0"], dense(q["Dense_0"], conv))
+
+
+def mlp(q, x, n):
+    for i in range(n - 1):
+        x = relu(dense(q[f"Dense_{i}"], x))
+    return dense(q[f"Dense_{n - 1}"], x)
+
+
+def double_q(p, z, a):
+    q = p["params"]["VmapMLP_0"]
+    x = np.concatenate([z, a], -1)
+    out = []
+    for k in range(2):
+        qk = {name: {kk: v[k] for kk, v in layer.items()} for name, layer in q.items()}
+        out.append(mlp(qk, x, 3)[:, 0])
+    return np.stack(out)
+
+
+def actor(p, conv, scale=0.5, lo=-10.0, hi=2.0):
+    q = p["params"]
+    h = head({"params": q["head"]}, conv) * scale
+    out = mlp(q["mlp"], h, 3)
+    mean, raw = np.split(out, 2, -1)
+    return mean, lo + 0.5 * (hi - lo) * (np.tanh(raw) + 1.0)
+
+
+def meta(p, x, y):
+    q = p["params"]
+    return dense(q["TorchDense_1"], relu(dense(q["TorchDense_0"], np.concatenate([x, y], -1))))[:, 0]
+
+
+def dyn(p, z, a, smin=1e-4, smax=10.0):
+    q = p["params"]
+    h = relu(layer_norm(q["LayerNorm_0"], dense(q["TorchDense_0"], np.concatenate([z, a], -1))))
+    return dense(q["mu"], h), smin + (smax - smin) * sigmoid(dense(q["sigma"], h))
+
+
+def decoder(p, z):
+    q = p["params"]
+    return dense(q["TorchDense_1"], relu(layer_norm(q["LayerNorm_0"], dense(q["TorchDense_0"], z))))[:, 0]
+
+
+def softmax(x):
+    e = np.exp(x - x.max())
+    return e / e.sum()
+
+
+def huber(x):
+    return np.where(np.abs(x) < 1.0, 0.5 * x**2, np.abs(x) - 0.5)
+
+
+def w2_squared(mi, si, mj, sj):
+    return ((mi - mj) ** 2).sum(-1) + ((si - sj) ** 2).sum(-1)
+
+
+def meta_learner_loss(model, form, c, h1, h2, perm, r, target_action, gamma=0.99, rd=50):
+    """Eq. 9 (paper) or the released code's form, written out term by term."""
+    zr1, zd1, zr2, zd2 = h1[:, :rd], h1[:, rd:], h2[:, :rd], h2[:, rd:]
+    mu, sig = dyn(model["dyn"], zd1, target_action)
+    j = perm
+    if form == "paper":
+        R = np.abs(r - r[j])
+        D = np.sqrt(w2_squared(mu, sig, mu[j], sig[j]))
+        t1 = (1 - c) * (meta(model["f_r"], zr1, zr1[j]) - R) ** 2
+        t2 = c * (meta(model["f_d"], zd1, zd1[j]) - D) ** 2
+        t3 = (1 - c) * (meta(model["f_r"], zr2[j], zr2) - R) ** 2
+        t4 = c * (meta(model["f_d"], zd2[j], zd2) - D) ** 2
+        return np.mean(t1 + t2 + t3 + t4)
+    R = huber(r - r[j])
+    D = gamma * np.mean(np.sqrt((mu - mu[j]) ** 2 + (sig - sig[j]) ** 2), -1)
+    # released code: 2B pairs (i, j) = (s_i^1, s_j^1) then (s_j^1, s_i^2); 0.5 mean_2B of each squared term
+    rew = np.concatenate([meta(model["f_r"], zr1, zr1[j]), meta(model["f_r"], zr1[j], zr2)]) ** 2
+    dy = np.concatenate([meta(model["f_d"], zd1, zd1[j]), meta(model["f_d"], zd1[j], zd2)]) ** 2
+    R2, D2 = np.concatenate([R, R]), np.concatenate([D, D])
+    return 0.5 * np.mean(((1 - c) * rew - (1 - c) * R2) ** 2) + 0.5 * np.mean((c * dy - c * D2) ** 2)
+
+
+def model_loss(model, form, latent, action, next_latent, r, noise):
+    mu, sig = dyn(model["dyn"], latent, action)
+    if form == "paper":
+        return np.mean(((next_latent - mu) / (2 * sig)) ** 2)
+    diff = (0.5 * mu - 0.5 * next_latent) / sig
+    trans = np.mean(0.5 * diff**2 + np.log(sig))
+    return trans + np.mean((decoder(model["decoder"], mu + sig * noise) - r) ** 2)
