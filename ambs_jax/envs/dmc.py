@@ -396,6 +396,15 @@ class DMCEnv:
         self._stack = stack
         return stack, reward, done
 
+    def get_rng_state(self) -> list:
+        """JSON-ready state of the task's random generator (drives every reset), for exact resume."""
+        name, keys, pos, has_gauss, gauss = self._env.task.random.get_state()
+        return [name, np.asarray(keys).tolist(), int(pos), int(has_gauss), float(gauss)]
+
+    def set_rng_state(self, state: list) -> None:
+        name, keys, pos, has_gauss, gauss = state
+        self._env.task.random.set_state((name, np.asarray(keys, np.uint32), pos, has_gauss, gauss))
+
     def close(self) -> None:
         for _, r in self._renderers.values():
             try:

@@ -181,6 +181,13 @@ class SyntheticEnv:
         self._stack = stack
         return stack
 
+    def get_rng_state(self) -> dict:
+        """JSON-ready state of the generator that drives resets and noise, for exact resume."""
+        return self._rng.bit_generator.state
+
+    def set_rng_state(self, state: dict) -> None:
+        self._rng.bit_generator.state = state
+
     def close(self) -> None:
         pass
 
