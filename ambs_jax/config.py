@@ -87,3 +87,77 @@ class LearnerConfig:
 def to_dict(cfg) -> dict:
     """A JSON-ready dict of a (possibly nested) config dataclass."""
     return dataclasses.asdict(cfg)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One training run (SPEC §4). Budgets are in ENVIRONMENT (simulator) steps, as the papers state them;
+    an agent step is one policy action = `action_repeat` environment steps."""
+
+    task: str = "cheetah_run"
+    seed: int = 0
+    env_steps: int = 500_000
+    """total environment steps (agent steps x action repeat)"""
+    action_repeat: int | None = None
+    """None -> the task preset (SPEC §4), DEFAULT_ACTION_REPEAT for other suite tasks"""
+    batch_size: int = 128
+    capacity: int = 1_000_000
+    """replay capacity in transitions; capped at the run's number of agent steps (more can never be used)"""
+    seed_steps: int = 1000
+    """agent steps of uniform random actions before learning starts"""
+    catchup_updates: int | None = None
+    """updates done at once when learning starts (None -> seed_steps, as the released code)"""
+    eval_every: int = 10_000
+    """environment steps between evaluations (0: only at the end)"""
+    eval_episodes: int = 5
+    checkpoint_every: int = 100_000
+    """environment steps between checkpoints (also one at the end)"""
+    save_replay: bool = True
+    """store the replay buffer in checkpoints (exact resume; costs its size on disk)"""
+    log_dir: str = "runs"
+    run_name: str | None = None
+    """None -> <task>/<agent>_seed<seed>_<timestamp>"""
+    video: bool = True
+    """one gif of the first evaluation episode per evaluation"""
+    episode_agent_steps: int | None = None
+    """synthetic tasks only: episode length"""
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+
+    def validate(self) -> "RunConfig":
+        positive = ("env_steps", "batch_size", "capacity", "eval_episodes")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        for name in ("seed_steps", "eval_every", "checkpoint_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+        if self.action_repeat is not None and self.action_repeat < 1:
+            raise ValueError(f"action_repeat={self.action_repeat} must be >= 1")
+        if self.seed_steps < 1:
+            raise ValueError("seed_steps must be >= 1: the replay needs data before the first update")
+        self.learner.validate()
+        return self
+
+    def replace(self, **kw) -> "RunConfig":
+        return dataclasses.replace(self, **kw)
+
+
+def run_config_from_dict(d: dict) -> RunConfig:
+    """Inverse of `to_dict` for RunConfig (unknown keys are an error: a config from another version)."""
+    d = dict(d)
+    learner_d = d.pop("learner", {})
+    known_run = {f.name for f in dataclasses.fields(RunConfig)}
+    known_learner = {f.name for f in dataclasses.fields(LearnerConfig)}
+    unknown = sorted(set(d) - known_run) + sorted(f"learner.{k}" for k in set(learner_d) - known_learner)
+    if unknown:
+        raise ValueError(f"config has fields this version does not know: {unknown}")
+    return RunConfig(**d, learner=LearnerConfig(**learner_d))
+
+
+def config_diff(a: RunConfig, b: RunConfig, ignore=()) -> dict:
+    """{field: (a_value, b_value)} of differing fields, learner fields as 'learner.<name>'."""
+    da, db = to_dict(a), to_dict(b)
+    la, lb = da.pop("learner"), db.pop("learner")
+    out = {k: (da[k], db[k]) for k in da if da[k] != db[k] and k not in ignore}
+    out.update({f"learner.{k}": (la[k], lb[k]) for k in la if la[k] != lb[k] and f"learner.{k}" not in ignore})
+    return out

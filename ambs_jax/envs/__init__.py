@@ -30,13 +30,16 @@ __all__ = [
 ]
 
 
-def make_env(task: str, seed: int, action_repeat: int | None = None, **kw):
+def make_env(task: str, seed: int, action_repeat: int | None = None, background=None, **kw):
     """`SyntheticEnv` for names starting with ``"synthetic"``, else `DMCEnv`.
 
     Extra keyword arguments (``image_size``, ``frame_stack``, ``camera_id`` for
     DMC; ``image_size``, ``frame_stack``, ``action_dim``, ``episode_agent_steps``
-    for synthetic) are passed on.
+    for synthetic) are passed on.  ``background`` (DMC only): ``None`` or an
+    object from `ambs_jax.envs.backgrounds.make_background`.
     """
     if task.startswith("synthetic"):
+        if background is not None:
+            raise ValueError(f"background distractions need a dm-control task, not {task!r}")
         return SyntheticEnv(task=task, seed=seed, action_repeat=action_repeat, **kw)
-    return DMCEnv(task, seed, action_repeat=action_repeat, **kw)
+    return DMCEnv(task, seed, action_repeat=action_repeat, background=background, **kw)

@@ -266,6 +266,11 @@ class DMCEnv:
       image_size: rendered frames are ``image_size x image_size`` RGB.
       frame_stack: number of stacked frames (channels last, oldest first).
       camera_id: defaults to 0 (2 for quadruped domains, as PlaNet/DrQ do).
+      background: ``None`` (clean frames) or a background from
+        `ambs_jax.envs.backgrounds.make_background`: ``"video"`` mode recolours
+        the model and composites every rendered frame (B-dominant pixels
+        replaced), ``"davis"`` mode plays the video in the skybox texture.  The
+        background advances one frame per agent step (and per reset).
 
     ``done`` is the suite's time limit (``time_step.last()``): 1000 simulator
     steps, i.e. ``ceil(1000 / action_repeat)`` agent steps.  After ``done`` call
@@ -280,6 +285,7 @@ class DMCEnv:
         image_size: int = 84,
         frame_stack: int = 3,
         camera_id: int | None = None,
+        background=None,
     ):
         if frame_stack < 1:
             raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
@@ -299,7 +305,12 @@ class DMCEnv:
             camera_id = 2 if self.domain in _CAMERA_2_DOMAINS else 0
         self.camera_id = int(camera_id)
 
-        self._env = suite.load(self.domain, self.task_name, task_kwargs={"random": self.seed})
+        self.background = background
+        if background is None:
+            self._env = suite.load(self.domain, self.task_name, task_kwargs={"random": self.seed})
+        else:
+            self._env = background.load_env(self.domain, self.task_name, task_kwargs={"random": self.seed})
+            background.attach(self._env.physics.model.ptr, self.domain)
         spec = self._env.action_spec()
         self.action_dim = int(np.prod(spec.shape))
         self._action_shape = tuple(spec.shape)
@@ -341,7 +352,15 @@ class DMCEnv:
         """Current frame as a ``(size, size, 3)`` uint8 array (camera `camera_id`)."""
         r = self._renderer(int(size))
         r.update_scene(self._env.physics.data.ptr, camera=self.camera_id)
-        return r.render()
+        if self.background is None:
+            return r.render()
+        return self.background.composite(r.render())
+
+    def _sync_background(self) -> None:
+        """Push the background's current frame to the model / existing renderers."""
+        model = self._env.physics.model.ptr
+        renderers = [r for m, r in self._renderers.values() if m is model]
+        self.background.sync(model, renderers)
 
     # -- dm_env-like API ----------------------------------------------------
 
@@ -349,6 +368,9 @@ class DMCEnv:
         self._env.reset()
         self._agent_steps = 0
         self._needs_reset = False
+        if self.background is not None:
+            self.background.reset()
+            self._sync_background()
         frame = self.render(self.image_size)
         stack = np.empty(self.observation_shape, dtype=np.uint8)
         for i in range(self.frame_stack):
@@ -388,6 +410,9 @@ class DMCEnv:
         if done:
             self._needs_reset = True
 
+        if self.background is not None:
+            self.background.step()
+            self._sync_background()
         frame = self.render(self.image_size)
         # A fresh buffer per step: the returned obs is never mutated afterwards.
         stack = np.empty(self.observation_shape, dtype=np.uint8)
@@ -420,5 +445,6 @@ class DMCEnv:
     def __repr__(self) -> str:
         return (
             f"DMCEnv(task={self.task!r}, seed={self.seed}, action_repeat={self.action_repeat}, "
-            f"image_size={self.image_size}, frame_stack={self.frame_stack}, camera_id={self.camera_id})"
+            f"image_size={self.image_size}, frame_stack={self.frame_stack}, camera_id={self.camera_id}"
+            + (f", background={self.background!r})" if self.background is not None else ")")
         )

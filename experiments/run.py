@@ -1,0 +1,90 @@
+"""Train AMBS from pixels on a dm-control task.
+
+    python -m experiments.run --task cheetah_run
+    python -m experiments.run --task walker_walk --seed 1 --env-steps 100000 --loss-form paper
+    python -m experiments.run --resume runs/cheetah_run/ambs_official_seed0_20261213-170000
+
+Budgets are environment (simulator) steps; one agent step = action-repeat environment steps.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+
+# JAX must not grab all GPU memory up front: the renderer (EGL) and the replay buffer share the card.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from ambs_jax.config import RunConfig
+
+    d = RunConfig()
+    p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                argument_default=argparse.SUPPRESS)
+    a = p.add_argument
+    a("--task", help=f"dm-control task as domain_task, e.g. cheetah_run (default {d.task}); 'synthetic' is a "
+                     "tiny pixel task without rendering, for smoke tests")
+    a("--seed", type=int, help=f"random seed (default {d.seed})")
+    a("--env-steps", type=int, help=f"total ENVIRONMENT steps (default {d.env_steps:,})")
+    a("--action-repeat", type=int, help="override the task's action repeat (default: the task preset)")
+    a("--loss-form", choices=["official", "paper"],
+      help="'official' = the released code's maths (default), 'paper' = the printed equations")
+    a("--batch-size", type=int, help=f"batch size (default {d.batch_size})")
+    a("--capacity", type=int, help=f"replay capacity in transitions (default {d.capacity:,}; capped at the run's "
+                                   "agent steps)")
+    a("--seed-steps", type=int, help=f"agent steps of random actions before learning (default {d.seed_steps})")
+    a("--eval-every", type=int, help=f"environment steps between evaluations (default {d.eval_every:,}; 0: only "
+                                     "at the end)")
+    a("--eval-episodes", type=int, help=f"deterministic evaluation episodes (default {d.eval_episodes})")
+    a("--checkpoint-every", type=int, help=f"environment steps between checkpoints (default "
+                                           f"{d.checkpoint_every:,}; one is always written at the end)")
+    a("--no-save-replay", dest="save_replay", action="store_false",
+      help="leave the replay out of checkpoints (smaller; a resumed run refills it with random actions)")
+    a("--log-dir", help=f"root of run directories (default {d.log_dir})")
+    a("--run-name", help="run directory name under --log-dir (default <task>/ambs_<form>_seed<seed>_<time>)")
+    a("--no-video", dest="video", action="store_false", help="do not write evaluation gifs")
+    a("--episode-agent-steps", type=int, help="synthetic tasks only: episode length in agent steps")
+    a("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its latest checkpoint "
+                                          "(same config; --env-steps may be raised)")
+    a("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    return p
+
+
+LEARNER_FLAGS = {"loss_form"}
+
+
+def config_from_args(ns: dict, base=None):
+    from ambs_jax.config import RunConfig
+
+    base = base or RunConfig()
+    run_kw = {k: v for k, v in ns.items() if k not in LEARNER_FLAGS | {"resume", "progress"}}
+    learner_kw = {k: v for k, v in ns.items() if k in LEARNER_FLAGS}
+    return dataclasses.replace(base, **run_kw, learner=dataclasses.replace(base.learner, **learner_kw))
+
+
+def main(argv=None) -> int:
+    ns = vars(build_parser().parse_args(argv))
+    from ambs_jax import training
+    from ambs_jax.envs import GLBackendError, UnknownTaskError
+
+    try:
+        if "resume" in ns:
+            saved = training.load_run_config(ns["resume"])
+            cfg = config_from_args(ns, base=saved)
+            training.check_resume_config(saved, cfg)
+        else:
+            cfg = config_from_args(ns)
+        cfg.validate()
+        training.train(cfg, resume=ns.get("resume"), progress=ns.get("progress", True))
+    except (UnknownTaskError, GLBackendError, training.ResumeError, training.DivergenceError, ValueError,
+            MemoryError, FileExistsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
