@@ -179,8 +179,8 @@ def meta_learner_loss(model_params, nets, cfg, c, h1, h2, perm, reward, target_a
         "dynamics_target": jnp.mean(d_target),
         "f_r": 0.5 * jnp.mean(fr1 + fr2),
         "f_d": 0.5 * jnp.mean(fd1 + fd2),
-        "phi_r_norm": jnp.mean(jnp.linalg.norm(zr1, axis=-1)),
-        "phi_d_norm": jnp.mean(jnp.linalg.norm(zd1, axis=-1)),
+        "phi_r_norm": jnp.mean(jnp.abs(zr1)),  # mean |phi_r| (the paper's norm plot)
+        "phi_d_norm": jnp.mean(jnp.abs(zd1)),
     }
     return rep, aux
 

@@ -167,18 +167,21 @@ class _Stop:
             signal.signal(s, h)
 
 
-def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = True, quiet: bool = False) -> Path:
+def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = True, quiet: bool = False,
+          stop_after: int | None = None) -> Path:
     """Train one agent; returns the run directory. `resume`: a run directory to continue (cfg must match it,
-    except env_steps, which may be raised to extend the run)."""
+    except env_steps, which may be raised to extend the run; the replay keeps its capacity).
+    `stop_after`: checkpoint and return once this many env steps are done (a session-sized chunk of a long
+    run, or a simulated interruption); `--resume` continues exactly."""
     cfg.validate()
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    replay_capacity = None
     if resume is not None:
         run_dir = Path(resume)
         check_resume_config(load_run_config(run_dir), cfg)
+        replay_capacity = json.loads((run_dir / "config.json").read_text()).get("replay_capacity")
     else:
         run_dir = make_run_dir(cfg)
-    (run_dir / "config.json").write_text(json.dumps(
-        {"ambs_jax_version": ambs_jax.__version__, "run": to_dict(cfg)}, indent=2))
 
     env_kw = {"episode_agent_steps": cfg.episode_agent_steps} if cfg.task.startswith("synthetic") else {}
     env = make_env(cfg.task, cfg.seed, cfg.action_repeat, **env_kw)
@@ -187,7 +190,10 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
     ar = env.action_repeat
     obs_shape, frame_shape, action_dim = env.observation_shape, env.observation_shape[:2] + (3,), env.action_dim
     total_agent_steps = math.ceil(cfg.env_steps / ar)
-    capacity = min(cfg.capacity, total_agent_steps + 1)
+    # the buffer never holds more than the run's transitions; a resumed (possibly extended) run keeps its size
+    capacity = replay_capacity or min(cfg.capacity, total_agent_steps + 1)
+    (run_dir / "config.json").write_text(json.dumps(
+        {"ambs_jax_version": ambs_jax.__version__, "replay_capacity": capacity, "run": to_dict(cfg)}, indent=2))
     say(f"[run] {cfg.task}: action repeat {ar}, {cfg.env_steps:,} env steps = {total_agent_steps:,} agent steps, "
         f"device {jax.devices()[0].device_kind} ({jax.default_backend()}), run dir {run_dir}")
 
@@ -338,6 +344,10 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
                 if env_step >= loop["next_checkpoint"]:
                     checkpoint()
                     loop["next_checkpoint"] = (env_step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+                if stop_after is not None and env_step >= stop_after and loop["agent_step"] < total_agent_steps:
+                    checkpoint()
+                    say(f"[run] stopped after {env_step:,} env steps (--stop-after); resume with --resume {run_dir}")
+                    return run_dir
                 t_start_episode = time.time()
                 obs = env.reset()
                 buffer = replay.start_episode(buffer, obs[..., -3:])

@@ -49,18 +49,21 @@ def build_parser() -> argparse.ArgumentParser:
     a("--episode-agent-steps", type=int, help="synthetic tasks only: episode length in agent steps")
     a("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its latest checkpoint "
                                           "(same config; --env-steps may be raised)")
+    a("--stop-after", type=int, metavar="ENV_STEPS",
+      help="checkpoint and exit after this many env steps in total (split a long run into jobs; --resume it)")
     a("--no-progress", dest="progress", action="store_false", help="no progress bar")
     return p
 
 
 LEARNER_FLAGS = {"loss_form"}
+SESSION_FLAGS = {"resume", "progress", "stop_after"}
 
 
 def config_from_args(ns: dict, base=None):
     from ambs_jax.config import RunConfig
 
     base = base or RunConfig()
-    run_kw = {k: v for k, v in ns.items() if k not in LEARNER_FLAGS | {"resume", "progress"}}
+    run_kw = {k: v for k, v in ns.items() if k not in LEARNER_FLAGS | SESSION_FLAGS}
     learner_kw = {k: v for k, v in ns.items() if k in LEARNER_FLAGS}
     return dataclasses.replace(base, **run_kw, learner=dataclasses.replace(base.learner, **learner_kw))
 
@@ -68,6 +71,7 @@ def config_from_args(ns: dict, base=None):
 def main(argv=None) -> int:
     ns = vars(build_parser().parse_args(argv))
     from ambs_jax import training
+    from ambs_jax.checkpoint import CheckpointError
     from ambs_jax.envs import GLBackendError, UnknownTaskError
 
     try:
@@ -78,9 +82,10 @@ def main(argv=None) -> int:
         else:
             cfg = config_from_args(ns)
         cfg.validate()
-        training.train(cfg, resume=ns.get("resume"), progress=ns.get("progress", True))
+        training.train(cfg, resume=ns.get("resume"), progress=ns.get("progress", True),
+                       stop_after=ns.get("stop_after"))
     except (UnknownTaskError, GLBackendError, training.ResumeError, training.DivergenceError, ValueError,
-            MemoryError, FileExistsError) as e:
+            MemoryError, FileExistsError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

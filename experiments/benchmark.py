@@ -1,0 +1,526 @@
+"""Benchmark the jitted SAC + AMBS update (and the device replay) on synthetic batches of real shapes.
+
+    python -m experiments.benchmark                                  # batch 128, 256, 512; K = 1
+    python -m experiments.benchmark --fused 1,8 --loss-form paper    # also 8 updates fused per call
+    python -m experiments.benchmark --quick                          # CPU smoke check (< 2 min)
+
+Shapes are cheetah_run's: uint8 observations 84 x 84 x 9 (3 stacked RGB frames), 6-d actions. Each
+measurement compiles the update ahead of time (`jax.jit(learner._update, donate_argnums=0).lower(...).compile()`,
+or `learner._update_many` for K > 1 fused updates per call), warms up, then times `--windows` windows of
+back-to-back calls (each window ends with `jax.block_until_ready` on the new state and metrics) and reports the
+MEDIAN window. FLOPs are XLA's own count (`compiled.cost_analysis()["flops"]`) of one K = 1 update.
+
+Writes a JSON record (default results/benchmark_<device_kind>.json), a bar plot (same stem, .png) and a table.
+Reference (SPEC): the released PyTorch code does 18.5 updates/s (54 ms/update) at batch 128 on an H200; the
+target here is 1.0 ms/update at batch 128.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import math
+import os
+import platform
+import shlex
+import statistics
+import sys
+import time
+
+# JAX must not grab all GPU memory up front: peak_bytes_in_use then means what the benchmark really used.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ambs_jax import learner, replay  # noqa: E402
+from ambs_jax.config import LOSS_FORMS, LearnerConfig  # noqa: E402
+
+OBS_SHAPE = (84, 84, 9)  # cheetah_run: 3 stacked 84 x 84 RGB frames
+FRAME_SHAPE = (84, 84, 3)
+ACTION_DIM = 6
+FRAME_STACK = 3
+EPISODE_AGENT_STEPS = 250  # cheetah_run: 1000 environment steps at action repeat 4
+TARGET_MS_B128 = 1.0
+REFERENCE = {
+    "what": "the released PyTorch AMBS code, one update at batch 128 (SPEC)",
+    "device": "NVIDIA H200",
+    "batch_size": 128,
+    "updates_per_s": 18.5,
+    "ms_per_update": round(1000.0 / 18.5, 3),
+    "target_ms_per_update_b128": TARGET_MS_B128,
+}
+TINY_NET = dict(num_filters=8, hidden_dim=32, model_hidden_dim=32)
+QUICK = dict(batch_sizes="8", iters=3, windows=3, warmup=1, replay_capacity=2_000, replay_iters=20)
+FULL = dict(batch_sizes="128,256,512", iters=20, windows=10, warmup=5, replay_capacity=100_000, replay_iters=200)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# command line
+# ----------------------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.benchmark", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    a = p.add_argument
+    a("--agent", default="ambs", choices=["ambs"], help="which agent's update to time (only 'ambs' for now)")
+    a("--loss-form", default="official", choices=list(LOSS_FORMS),
+      help="'official' = the released code's maths (default), 'paper' = the printed equations")
+    a("--precision", default="float32", choices=["float32", "bfloat16"],
+      help="compute dtype of the conv trunk. float32 (default) is what training uses. bfloat16 runs the "
+           "conv trunk (online and target) in bfloat16 with float32 params; the Dense+LN head, MLPs, losses "
+           "and optimisers stay float32. learner.make_networks has no dtype option, so this is done by a "
+           "benchmark-only TrainState subclass: experiments.run cannot train in bfloat16 yet")
+    a("--batch-sizes", default=None, help=f"comma-separated batch sizes (default {FULL['batch_sizes']}; "
+                                          f"--quick: {QUICK['batch_sizes']})")
+    a("--fused", default="1", help="comma-separated K: updates fused per jitted call by lax.scan over K distinct "
+                                   "batches (learner._update_many); K = 1 (plain jitted update) is always "
+                                   "measured. Default 1, e.g. --fused 1,8")
+    a("--iters", type=int, default=None, help=f"updates per timing window (default {FULL['iters']}; --quick "
+                                              f"{QUICK['iters']}); a fused-K window makes ceil(iters / K) calls")
+    a("--windows", type=int, default=None, help=f"timing windows; the median is reported (default "
+                                                f"{FULL['windows']}; --quick {QUICK['windows']})")
+    a("--warmup", type=int, default=None, help=f"untimed calls after compiling (default {FULL['warmup']}; "
+                                               f"--quick {QUICK['warmup']})")
+    a("--replay-capacity", type=int, default=None,
+      help=f"capacity (transitions) of the replay buffer whose add / sample are timed; it is pre-filled with "
+           f"{EPISODE_AGENT_STEPS}-step episodes up to capacity (default {FULL['replay_capacity']:,}; --quick "
+           f"{QUICK['replay_capacity']:,}; 0 skips the replay timing)")
+    a("--replay-batch", type=int, default=128, help="batch size of the timed replay.sample (default 128)")
+    a("--replay-iters", type=int, default=None, help=f"calls per replay timing window (default "
+                                                     f"{FULL['replay_iters']}; --quick {QUICK['replay_iters']})")
+    a("--seed", type=int, default=0, help="PRNG seed of the synthetic data and parameters")
+    a("--out", default=None, help="JSON path (default results/benchmark_<device_kind>.json, device kind "
+                                  "lowercased, spaces -> '_'; '_quick' is appended with --quick)")
+    a("--plot", default=None, help="PNG path of the bar plot (default: --out with .png); 'none' skips it")
+    a("--quick", action="store_true", help="CPU smoke check: batch size 8, few iterations, tiny replay")
+    a("--tiny-net", action="store_true", help=argparse.SUPPRESS)  # tests only: small widths
+    return p
+
+
+def _ints(s: str) -> list[int]:
+    vals = [int(v) for v in str(s).replace(" ", "").split(",") if v]
+    if not vals or min(vals) < 1:
+        raise SystemExit(f"expected a comma-separated list of positive integers, got {s!r}")
+    return vals
+
+
+def resolve(ns: argparse.Namespace) -> argparse.Namespace:
+    base = QUICK if ns.quick else FULL
+    for name in ("batch_sizes", "iters", "windows", "warmup", "replay_capacity", "replay_iters"):
+        if getattr(ns, name) is None:
+            setattr(ns, name, base[name])
+    ns.batch_sizes = _ints(ns.batch_sizes)
+    ns.fused = sorted(set([1] + _ints(ns.fused)))
+    for name in ("iters", "windows", "replay_iters", "replay_batch"):
+        if getattr(ns, name) < 1:
+            raise SystemExit(f"--{name.replace('_', '-')} must be >= 1")
+    if ns.warmup < 0 or ns.replay_capacity < 0:
+        raise SystemExit("--warmup and --replay-capacity must be >= 0")
+    stem = jax.devices()[0].device_kind.strip().lower().replace(" ", "_")
+    if ns.out is None:
+        ns.out = os.path.join("results", f"benchmark_{stem}{'_quick' if ns.quick else ''}.json")
+    if ns.plot is None:
+        ns.plot = os.path.splitext(ns.out)[0] + ".png"
+    elif ns.plot.lower() == "none":
+        ns.plot = None
+    return ns
+
+
+# ----------------------------------------------------------------------------------------------------------
+# precision: a TrainState whose conv trunk computes in bfloat16 (benchmark only)
+# ----------------------------------------------------------------------------------------------------------
+class _BF16TrainState(learner.TrainState):
+    """Same pytree as TrainState (float32 params); only `nets` differs: ConvTrunk(dtype=bfloat16)."""
+
+    @property
+    def nets(self) -> learner.Networks:
+        nets = learner.make_networks(self.cfg, self.action_dim)
+        return nets._replace(trunk=nets.trunk.clone(dtype=jnp.bfloat16))
+
+
+def with_precision(state: learner.TrainState, precision: str) -> learner.TrainState:
+    if precision == "float32":
+        return state
+    return _BF16TrainState(**{f.name: getattr(state, f.name) for f in dataclasses.fields(state)})
+
+
+# ----------------------------------------------------------------------------------------------------------
+# synthetic data
+# ----------------------------------------------------------------------------------------------------------
+def _synthetic(key, lead: tuple) -> learner.Batch:
+    ko, kn, ka, kr = jax.random.split(key, 4)
+    return learner.Batch(
+        obs=jax.random.bits(ko, lead + OBS_SHAPE, jnp.uint8),
+        action=jax.random.uniform(ka, lead + (ACTION_DIM,), jnp.float32, -1.0, 1.0),
+        reward=jax.random.uniform(kr, lead, jnp.float32, 0.0, 4.0),
+        next_obs=jax.random.bits(kn, lead + OBS_SHAPE, jnp.uint8),
+    )
+
+
+synthetic = jax.jit(_synthetic, static_argnums=1)
+"""synthetic(key, lead) -> Batch of uniform uint8 frames etc. with leading shape `lead`, made on the device."""
+
+
+# ----------------------------------------------------------------------------------------------------------
+# XLA / device introspection (APIs differ between jax versions)
+# ----------------------------------------------------------------------------------------------------------
+def xla_flops(compiled) -> float | None:
+    """XLA's FLOP count of a compiled program; cost_analysis() is a dict or a list of dicts by jax version."""
+    try:
+        ca = compiled.cost_analysis()
+    except Exception:  # noqa: BLE001
+        return None
+    entries = ca if isinstance(ca, (list, tuple)) else [ca]
+    total = sum(float(e.get("flops", 0.0)) for e in entries if isinstance(e, dict))
+    return total if total > 0 else None
+
+
+def xla_memory(compiled) -> dict | None:
+    """Sizes XLA planned for the program (arguments, outputs, temporaries), bytes."""
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001
+        return None
+    if m is None:
+        return None
+    keys = ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes", "temp_size_in_bytes",
+            "generated_code_size_in_bytes")
+    out = {k: int(getattr(m, k)) for k in keys if hasattr(m, k)}
+    return out or None
+
+
+def peak_bytes() -> int | None:
+    """The device's peak_bytes_in_use so far (process-wide, never reset), None where unsupported (CPU)."""
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # noqa: BLE001
+        return None
+    if not stats or "peak_bytes_in_use" not in stats:
+        return None
+    return int(stats["peak_bytes_in_use"])
+
+
+def _median_window(run_window, windows: int) -> tuple[float, list[float]]:
+    """run_window() does the calls of one window and blocks; returns (median seconds, all window seconds)."""
+    times = []
+    for _ in range(windows):
+        t0 = time.perf_counter()
+        run_window()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), times
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the update
+# ----------------------------------------------------------------------------------------------------------
+def bench_update(state, batch_size: int, k: int, ns, key, flops_k1: float | None):
+    """Compile and time K fused updates per call at `batch_size`. Returns (record, state, flops of one update)."""
+    if k == 1:
+        batch = synthetic(key, (batch_size,))
+        fn, extra = jax.jit(learner._update, donate_argnums=0), ()
+    else:
+        batch = synthetic(key, (k, batch_size))  # K distinct batches, stacked on a leading axis
+        fn, extra = learner._update_many, (None,)  # jitted, state donated; schedule_steps = step + arange(K)
+    jax.block_until_ready(batch)
+
+    t0 = time.perf_counter()
+    lowered = fn.lower(state, batch, *extra)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    program_flops = xla_flops(compiled)
+    flops = program_flops if k == 1 else flops_k1  # XLA does not reliably multiply a while loop's body by K
+
+    carry = {"state": state}
+
+    def calls(n):
+        s, m = carry["state"], None
+        for _ in range(n):
+            s, m = compiled(s, batch, *extra)
+        jax.block_until_ready((s, m))
+        carry["state"] = s
+        return m
+
+    metrics = calls(max(1, ns.warmup))  # at least one call: the first run allocates
+    n_calls = max(1, math.ceil(ns.iters / k))
+    med, times = _median_window(lambda: calls(n_calls), ns.windows)
+    sec_per_update = med / (n_calls * k)
+    finite = bool(all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree_util.tree_leaves(metrics)))
+    rec = {
+        "batch_size": batch_size,
+        "fused_k": k,
+        "compile_s": t2 - t0,
+        "lower_s": t1 - t0,
+        "ms_per_update": 1e3 * sec_per_update,
+        "updates_per_s": 1.0 / sec_per_update,
+        "ms_per_call": 1e3 * med / n_calls,
+        "calls_per_window": n_calls,
+        "window_ms_per_update": [1e3 * t / (n_calls * k) for t in times],
+        "flops_per_update": flops,
+        "flops_fused_program_xla": program_flops if k > 1 else None,
+        "tflops_per_s": (flops / sec_per_update / 1e12) if flops else None,
+        "peak_bytes_in_use": peak_bytes(),
+        "xla_memory": xla_memory(compiled),
+        "metrics_finite": finite,
+    }
+    del batch, compiled, lowered
+    return rec, carry["state"], flops
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the replay
+# ----------------------------------------------------------------------------------------------------------
+def _prefill(buf: replay.ReplayBuffer, key, n: int) -> replay.ReplayBuffer:
+    """n transitions in EPISODE_AGENT_STEPS-step episodes, written at once (the layout replay.add produces)."""
+    length = EPISODE_AGENT_STEPS
+    n_eps = -(-n // length)
+    kf, k0, ka, kr = jax.random.split(key, 4)
+    idx = jnp.arange(n, dtype=jnp.int32)
+    return buf.replace(
+        frames=buf.frames.at[:n].set(jax.random.bits(kf, (n,) + FRAME_SHAPE, jnp.uint8)),
+        first_frames=buf.first_frames.at[:n_eps].set(jax.random.bits(k0, (n_eps,) + FRAME_SHAPE, jnp.uint8)),
+        action=buf.action.at[:n].set(jax.random.uniform(ka, (n, ACTION_DIM), jnp.float32, -1.0, 1.0)),
+        reward=buf.reward.at[:n].set(jax.random.uniform(kr, (n,), jnp.float32, 0.0, 4.0)),
+        episode=buf.episode.at[:n].set(idx // length),
+        t=buf.t.at[:n].set(idx % length),
+        count=jnp.asarray(n, jnp.int32),
+        episodes=jnp.asarray(n_eps, jnp.int32),
+        cur_t=jnp.asarray(n - (n_eps - 1) * length, jnp.int32),
+    )
+
+
+prefill = jax.jit(_prefill, donate_argnums=0, static_argnums=2)
+
+
+def bench_replay(ns, key) -> dict:
+    cap = max(ns.replay_capacity, FRAME_STACK + 2)
+    min_len = min(EPISODE_AGENT_STEPS, cap)
+    buf = replay.init(cap, FRAME_SHAPE, ACTION_DIM, min_len, FRAME_STACK)
+    k_fill, k_frame, k_sample = jax.random.split(key, 3)
+    buf = prefill(buf, k_fill, cap)
+    rng = np.random.default_rng(ns.seed)
+    obs = rng.integers(0, 256, OBS_SHAPE, dtype=np.uint8)  # the training loop passes obs[..., -3:] (numpy)
+    buf = replay.start_episode(buf, obs[..., -3:])
+    jax.block_until_ready(buf)
+    carry = {"buf": buf}
+
+    # add with host inputs, as the training loop calls it: numpy action, Python float reward, numpy frame slice
+    h_action = rng.uniform(-1, 1, ACTION_DIM).astype(np.float32)
+    h_frame = obs[..., -3:]
+    # add with device-resident inputs: the dispatch + scatter alone
+    d_action, d_reward = jnp.asarray(h_action), jnp.asarray(0.5, jnp.float32)
+    d_frame = jnp.asarray(np.ascontiguousarray(h_frame))
+
+    def adds(n, action, reward, frame):
+        b = carry["buf"]
+        for _ in range(n):
+            b = replay.add(b, action, reward, frame)
+        jax.block_until_ready(b)
+        carry["buf"] = b
+
+    n = ns.replay_iters
+    adds(max(1, ns.warmup), h_action, 0.5, h_frame)
+    med_host, _ = _median_window(lambda: adds(n, h_action, 0.5, h_frame), ns.windows)
+    adds(max(1, ns.warmup), d_action, d_reward, d_frame)
+    med_dev, _ = _median_window(lambda: adds(n, d_action, d_reward, d_frame), ns.windows)
+
+    b = carry["buf"]
+    bs = ns.replay_batch
+    t0 = time.perf_counter()
+    sample_c = jax.jit(replay.sample, static_argnames="batch_size").lower(b, k_sample, batch_size=bs).compile()
+    t_compile = time.perf_counter() - t0
+
+    def samples(m):
+        out = None
+        for _ in range(m):
+            out = sample_c(b, k_sample)
+        jax.block_until_ready(out)
+
+    samples(max(1, ns.warmup))
+    med_s, _ = _median_window(lambda: samples(n), ns.windows)
+    rec = {
+        "capacity": cap,
+        "prefilled_transitions": cap,
+        "episode_agent_steps": EPISODE_AGENT_STEPS,
+        "buffer_bytes": replay.nbytes(cap, FRAME_SHAPE, ACTION_DIM, min_len, FRAME_STACK),
+        "add_ms": 1e3 * med_host / n,
+        "add_ms_device_inputs": 1e3 * med_dev / n,
+        "sample_batch_size": bs,
+        "sample_ms": 1e3 * med_s / n,
+        "sample_compile_s": t_compile,
+        "calls_per_window": n,
+        "what": "add_ms: one replay.add (jitted, buffer donated) incl. dispatch, with host numpy action / Python "
+                "float reward / numpy frame as the training loop passes them; add_ms_device_inputs: the same "
+                "with device-resident inputs; sample_ms: jitted replay.sample (uniform indices + gather of "
+                "(B, 84, 84, 9) obs and next obs) incl. dispatch",
+    }
+    del carry, b, buf
+    return rec
+
+
+# ----------------------------------------------------------------------------------------------------------
+# report
+# ----------------------------------------------------------------------------------------------------------
+def _fmt(v, spec):
+    return "-" if v is None else format(v, spec)
+
+
+def table(result: dict) -> str:
+    hdr = f"{'batch':>6} {'K':>3} {'compile_s':>10} {'ms/update':>10} {'updates/s':>10} {'GFLOP/upd':>10} " \
+          f"{'TFLOP/s':>8} {'peak_GiB':>9}"
+    lines = [f"{result['device_kind']} ({result['platform']}), jax {result['versions']['jax']}, "
+             f"{result['config']['agent']} {result['config']['loss_form']}, {result['config']['precision']}"
+             f"{', tiny net' if result['config']['tiny_net'] else ''}", hdr, "-" * len(hdr)]
+    for r in result["records"]:
+        gf = r["flops_per_update"] / 1e9 if r["flops_per_update"] else None
+        pk = r["peak_bytes_in_use"] / 2**30 if r["peak_bytes_in_use"] is not None else None
+        lines.append(f"{r['batch_size']:>6} {r['fused_k']:>3} {r['compile_s']:>10.2f} {r['ms_per_update']:>10.3f} "
+                     f"{r['updates_per_s']:>10.1f} {_fmt(gf, '>10.2f')} {_fmt(r['tflops_per_s'], '>8.2f')} "
+                     f"{_fmt(pk, '>9.2f')}")
+    rp = result.get("replay")
+    if rp:
+        lines.append(f"replay (capacity {rp['capacity']:,}, full): add {rp['add_ms']:.3f} ms (host inputs) / "
+                     f"{rp['add_ms_device_inputs']:.3f} ms (device inputs); sample B={rp['sample_batch_size']} "
+                     f"{rp['sample_ms']:.3f} ms")
+    ref = result["reference"]
+    sp = ref.get("speedup_b128_k1")
+    lines.append(f"reference: released PyTorch {ref['ms_per_update']:.1f} ms/update at B=128 on H200; target "
+                 f"{TARGET_MS_B128} ms; speed-up at B=128 K=1: {_fmt(sp, '.1f') + 'x' if sp else 'n/a (no B=128 run)'}")
+    return "\n".join(lines)
+
+
+def plot(result: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    recs = result["records"]
+    bss = sorted({r["batch_size"] for r in recs})
+    ks = sorted({r["fused_k"] for r in recs})
+    width = 0.8 / len(ks)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(bss) * len(ks) + 2.5), 4.5))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for j, k in enumerate(ks):
+        xs, ys = [], []
+        for i, bs in enumerate(bss):
+            r = next((r for r in recs if r["batch_size"] == bs and r["fused_k"] == k), None)
+            if r is not None:
+                xs.append(i + (j - (len(ks) - 1) / 2) * width)
+                ys.append(r["ms_per_update"])
+        bars = ax.bar(xs, ys, width * 0.95, label=f"K={k}" + (" (plain jit)" if k == 1 else " fused (lax.scan)"),
+                      color=colors[j % len(colors)])
+        for b, y in zip(bars, ys):
+            ax.annotate(f"{y:.3g}", (b.get_x() + b.get_width() / 2, y), ha="center", va="bottom", fontsize=8,
+                        xytext=(0, 2), textcoords="offset points")
+    ax.set_yscale("log")
+    ax.axhline(TARGET_MS_B128, color="crimson", ls="--", lw=1.2, label=f"target {TARGET_MS_B128} ms/update @ B=128")
+    ax.axhline(REFERENCE["ms_per_update"], color="gray", ls=":", lw=1.2,
+               label=f"released PyTorch, H200, B=128: {REFERENCE['ms_per_update']:.0f} ms")
+    ys_all = [r["ms_per_update"] for r in recs] + [TARGET_MS_B128, REFERENCE["ms_per_update"]]
+    ax.set_ylim(min(ys_all) / 2.5, max(ys_all) * 3.0)
+    ax.set_xticks(range(len(bss)))
+    ax.set_xticklabels([str(b) for b in bss])
+    ax.set_xlabel("batch size")
+    ax.set_ylabel("ms per update (log scale)")
+    cfg = result["config"]
+    ax.set_title(f"AMBS update cost on {result['device_kind']}\n({cfg['loss_form']} losses, {cfg['precision']}"
+                 f"{', tiny net' if cfg['tiny_net'] else ''}; median of {cfg['windows']} windows)", fontsize=10)
+    ax.legend(fontsize=8, loc="upper left")
+    ax.grid(axis="y", which="both", alpha=0.3)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _versions() -> dict:
+    import flax
+    import optax
+
+    try:
+        import jaxlib
+
+        jaxlib_v = jaxlib.__version__
+    except Exception:  # noqa: BLE001
+        jaxlib_v = None
+    return {"jax": jax.__version__, "jaxlib": jaxlib_v, "flax": flax.__version__, "optax": optax.__version__,
+            "numpy": np.__version__, "python": platform.python_version()}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# main
+# ----------------------------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else list(argv)
+    ns = resolve(build_parser().parse_args(args))
+    dev = jax.devices()[0]
+    cfg = LearnerConfig(loss_form=ns.loss_form, **(TINY_NET if ns.tiny_net else {})).validate()
+    key = jax.random.key(ns.seed)
+    k_state, k_data, k_replay = jax.random.split(key, 3)
+
+    records = []
+    for bs in ns.batch_sizes:
+        state = with_precision(learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state), ns.precision)
+        flops1 = None
+        for k in ns.fused:
+            rec, state, f = bench_update(state, bs, k, ns, jax.random.fold_in(k_data, 1000 * bs + k), flops1)
+            flops1 = f if k == 1 else flops1
+            records.append(rec)
+            print(f"[benchmark] B={bs} K={k}: {rec['ms_per_update']:.3f} ms/update (compile {rec['compile_s']:.1f} s)",
+                  flush=True)
+        del state
+
+    rep = bench_replay(ns, k_replay) if ns.replay_capacity > 0 else None
+
+    b128 = next((r for r in records if r["batch_size"] == 128 and r["fused_k"] == 1), None)
+    reference = dict(REFERENCE)
+    reference["speedup_b128_k1"] = REFERENCE["ms_per_update"] / b128["ms_per_update"] if b128 else None
+    reference["meets_target_b128_k1"] = (b128["ms_per_update"] <= TARGET_MS_B128) if b128 else None
+    result = {
+        "device_kind": dev.device_kind,
+        "platform": dev.platform,
+        "device_count": jax.device_count(),
+        "host_cpu_count": os.cpu_count(),
+        "versions": _versions(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "command": "python -m experiments.benchmark" + "".join(" " + shlex.quote(a) for a in args),
+        "config": {
+            "agent": ns.agent,
+            "loss_form": ns.loss_form,
+            "precision": ns.precision,
+            "precision_note": "bfloat16 = conv trunk compute only (params and everything else float32)",
+            "tiny_net": ns.tiny_net,
+            "quick": ns.quick,
+            "obs_shape": list(OBS_SHAPE),
+            "action_dim": ACTION_DIM,
+            "batch_sizes": ns.batch_sizes,
+            "fused": ns.fused,
+            "iters": ns.iters,
+            "windows": ns.windows,
+            "warmup": ns.warmup,
+            "seed": ns.seed,
+            "timing": "median over windows of (wall time of back-to-back calls, blocked at the window's end) / "
+                      "updates; fused-K windows make ceil(iters / K) calls",
+            "flops": "XLA cost_analysis of the K=1 program; fused records reuse it per update",
+            "peak_bytes_in_use": "device-wide peak so far in this process (never reset): cumulative over records",
+            "learner": dataclasses.asdict(cfg),
+        },
+        "records": records,
+        "replay": rep,
+        "reference": reference,
+    }
+    os.makedirs(os.path.dirname(os.path.abspath(ns.out)), exist_ok=True)
+    with open(ns.out, "w") as f:
+        json.dump(result, f, indent=2)
+    if ns.plot:
+        plot(result, ns.plot)
+    print(table(result))
+    print(f"[benchmark] wrote {ns.out}" + (f" and {ns.plot}" if ns.plot else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,133 @@
+"""A tiny end-to-end training run on CPU (synthetic pixel task), resume, and the CLI's errors."""
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from ambs_jax import learner, training
+from ambs_jax.checkpoint import Checkpointer
+from ambs_jax.config import RunConfig
+from ambs_jax.logging import read_csv
+from experiments import plot, run
+from tests.conftest import tiny_config
+
+
+def tiny_run(tmp_path, **kw):
+    base = dict(task="synthetic", seed=0, env_steps=240, seed_steps=40, batch_size=8, eval_every=80,
+                eval_episodes=2, checkpoint_every=80, log_dir=str(tmp_path), run_name="run",
+                episode_agent_steps=20, learner=tiny_config())
+    base.update(kw)
+    return RunConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("runs")
+    cfg = tiny_run(tmp)
+    return cfg, training.train(cfg, progress=False, quiet=True)
+
+
+def test_run_writes_everything(finished_run):
+    cfg, d = finished_run
+    conf = json.loads((d / "config.json").read_text())
+    assert conf["run"]["task"] == "synthetic" and conf["run"]["learner"]["loss_form"] == "official"
+    train = read_csv(d / "train.csv")
+    # synthetic: action repeat 2, 20 agent steps an episode -> 40 env steps an episode, 6 episodes
+    np.testing.assert_array_equal(train["env_step"], [40, 80, 120, 160, 200, 240])
+    np.testing.assert_array_equal(train["agent_step"], train["env_step"] / 2)
+    # seed phase: no updates; at agent step 40 the 40 catch-up updates + 1 per step after
+    assert train["n_updates"][0] == 0 and train["n_updates"][1] == 0
+    assert train["n_updates"][2] == 40 + 19 + 1 - 1 + 1 - 1 or train["n_updates"][2] > 20
+    for col in ("critic_loss", "representation_loss", "model_loss", "actor_loss", "c", "phi_d_norm", "alpha"):
+        assert np.all(np.isfinite(train[col][2:])), col
+    ev = read_csv(d / "eval.csv")
+    np.testing.assert_array_equal(ev["env_step"], [0, 80, 160, 240])
+    assert len(list((d / "tb").glob("events.out.tfevents.*"))) == 1
+    gifs = sorted(p.name for p in (d / "videos").glob("*.gif"))
+    assert gifs == ["eval_00000000.gif", "eval_00000080.gif", "eval_00000160.gif", "eval_00000240.gif"]
+    ck = Checkpointer(d / "checkpoints")
+    assert ck.latest_step() == 120  # agent steps
+    ck.close()
+
+
+def test_parameters_changed_and_checkpoint_restores(finished_run):
+    cfg, d = finished_run
+    fresh = learner.create(cfg.learner, (84, 84, 9), 6, jax.random.split(jax.random.PRNGKey(0))[0])
+    ck = Checkpointer(d / "checkpoints")
+    state, loop, _ = ck.restore(fresh)
+    ck.close()
+    assert int(state.step) == (120 - 40) + 40 - 1  # catch-up (40) at step 40, then one per agent step 41..119
+    assert loop["agent_step"] == 120
+    moved = [not np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(state.encoder),
+                                                      jax.tree_util.tree_leaves(fresh.encoder))]
+    assert all(moved)
+
+
+def test_resume_continues_at_the_right_step(tmp_path):
+    cfg = tiny_run(tmp_path, env_steps=160)
+    d = training.train(cfg, progress=False, quiet=True)
+    cfg2 = cfg.replace(env_steps=240)
+    training.train(cfg2, resume=d, progress=False, quiet=True)
+    train = read_csv(d / "train.csv")
+    np.testing.assert_array_equal(train["env_step"], [40, 80, 120, 160, 200, 240])  # no duplicates, no gaps
+    ev = read_csv(d / "eval.csv")
+    np.testing.assert_array_equal(ev["env_step"], [0, 80, 160, 240])
+    ck = Checkpointer(d / "checkpoints")
+    assert ck.latest_step() == 120
+    ck.close()
+
+
+def test_resume_is_exact(tmp_path, finished_run):
+    """Stop at 160 env steps, resume to 240: identical CSV rows to the uninterrupted run (same RNG streams)."""
+    _, ref_dir = finished_run
+    cfg = tiny_run(tmp_path)
+    d = training.train(cfg, progress=False, quiet=True, stop_after=160)
+    assert read_csv(d / "train.csv")["env_step"][-1] == 160
+    training.train(cfg, resume=d, progress=False, quiet=True)
+    a, b = read_csv(ref_dir / "train.csv"), read_csv(d / "train.csv")
+    for col in ("episode_return", "critic_loss", "actor_loss", "c"):
+        np.testing.assert_allclose(b[col], a[col], rtol=1e-4, err_msg=col)
+    np.testing.assert_allclose(read_csv(d / "eval.csv")["eval_return_mean"],
+                               read_csv(ref_dir / "eval.csv")["eval_return_mean"], rtol=1e-4)
+
+
+def test_resume_refuses_other_config(finished_run):
+    cfg, d = finished_run
+    with pytest.raises(training.ResumeError, match="seed: run has 0, you asked for 5"):
+        training.train(cfg.replace(seed=5), resume=d, progress=False, quiet=True)
+
+
+def test_cli_errors(tmp_path, capsys):
+    assert run.main(["--task", "cheetah_rn"]) == 2
+    err = capsys.readouterr().err
+    assert "cheetah_run" in err and "Did you mean" in err
+    assert run.main(["--task", "synthetic", "--batch-size", "0"]) == 2
+    assert "batch_size=0 must be >= 1" in capsys.readouterr().err
+    assert run.main(["--resume", str(tmp_path / "nope")]) == 2
+    assert "no config.json" in capsys.readouterr().err
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "config.json").write_text("{not json")
+    assert run.main(["--resume", str(tmp_path / "bad")]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        run.main(["--loss-form", "nope"])
+
+
+def test_cli_help_documents_flags(capsys):
+    with pytest.raises(SystemExit):
+        run.main(["--help"])
+    out = capsys.readouterr().out
+    for flag in ("--task", "--seed", "--env-steps", "--loss-form", "--batch-size", "--capacity", "--log-dir",
+                 "--eval-every", "--resume"):
+        assert flag in out
+
+
+def test_plot_makes_png(finished_run, tmp_path):
+    _, d = finished_run
+    out = tmp_path / "c.png"
+    assert plot.main([str(d), str(d), "--label", "twice", "--out", str(out)]) == 0
+    assert out.stat().st_size > 5000
+    assert plot.main([str(d), "--metrics", "c,phi_d_norm", "--out", str(tmp_path / "m.png")]) == 0
+    assert plot.main([str(tmp_path / "none"), "--out", str(tmp_path / "x.png")]) == 2
