@@ -257,10 +257,13 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
             f"({time.time() - t:.1f} s)")
 
     acc = zero_acc(names)
+    totals = {"env_s": 0.0, "learner_wait_s": 0.0, "eval_s": 0.0, "checkpoint_s": 0.0, "agent_steps": 0,
+              "steady_fps": [], "steady_env_ms": [], "steady_learner_ms": []}
     t_env = t_learn = 0.0
     ep_return, ep_steps = 0.0, 0
     t_start_episode = time.time()
     wall0 = time.time() - loop["wall_time"]
+    session_start = time.time()
     bar = None
     if progress:
         from tqdm import tqdm
@@ -293,6 +296,7 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
                 buffer = replay.add(buffer, action, reward, obs[..., -3:])
                 t_learn += t1 - t0
                 t_env += t2 - t1
+                totals["agent_steps"] += 1
                 ep_return += reward
                 ep_steps += 1
                 loop["agent_step"] = step + 1
@@ -319,6 +323,12 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
                        "env_ms": 1e3 * t_env / ep_steps, "learner_ms": 1e3 * t_learn / ep_steps,
                        "n_updates": n_up, "wall_time": loop["wall_time"], **means}
                 train_csv.write(row)
+                totals["env_s"] += t_env
+                totals["learner_wait_s"] += t_learn
+                if n_up == ep_steps:  # a steady-state episode: one update per agent step, no catch-up
+                    totals["steady_fps"].append(row["fps"])
+                    totals["steady_env_ms"].append(row["env_ms"])
+                    totals["steady_learner_ms"].append(row["learner_ms"])
                 tb.scalars("train", {k: row[k] for k in ("episode_return", "fps", "env_ms", "learner_ms")} | means,
                            env_step)
                 if bad:
@@ -339,10 +349,14 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
                 t_env = t_learn = 0.0
                 ep_return, ep_steps = 0.0, 0
                 if env_step >= loop["next_eval"]:
+                    te = time.time()
                     run_eval()
+                    totals["eval_s"] += time.time() - te
                     loop["next_eval"] = (env_step // cfg.eval_every + 1) * cfg.eval_every if cfg.eval_every else NEVER
                 if env_step >= loop["next_checkpoint"]:
+                    tc = time.time()
                     checkpoint()
+                    totals["checkpoint_s"] += time.time() - tc
                     loop["next_checkpoint"] = (env_step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
                 if stop_after is not None and env_step >= stop_after and loop["agent_step"] < total_agent_steps:
                     checkpoint()
@@ -356,6 +370,7 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
                 run_eval()
             loop["wall_time"] = time.time() - wall0
             checkpoint(mid_episode=False)
+            write_timing(run_dir, cfg, ar, totals, time.time() - session_start)
     finally:
         if bar is not None:
             bar.close()
@@ -364,6 +379,26 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
     say(f"[run] done: {loop['agent_step'] * ar:,} env steps in {loop['wall_time']:.0f} s; "
         f"final eval return {loop['last_eval_return']:.1f}; run dir {run_dir}")  # noqa: E501
     return run_dir
+
+
+def write_timing(run_dir, cfg, ar, totals, wall_s):
+    """timing.json: where this session's wall time went, and the steady-state frame rate."""
+    med = lambda xs: float(np.median(xs)) if xs else None  # noqa: E731
+    out = {
+        "device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "task": cfg.task,
+        "action_repeat": ar, "batch_size": cfg.batch_size, "agent_steps": totals["agent_steps"],
+        "env_steps": totals["agent_steps"] * ar, "wall_s": wall_s,
+        "env_s": totals["env_s"], "learner_wait_s": totals["learner_wait_s"], "eval_s": totals["eval_s"],
+        "checkpoint_s": totals["checkpoint_s"],
+        "env_frames_per_s_overall": totals["agent_steps"] * ar / max(wall_s, 1e-9),
+        "steady_state": {"episodes": len(totals["steady_fps"]), "env_frames_per_s": med(totals["steady_fps"]),
+                         "env_ms_per_agent_step": med(totals["steady_env_ms"]),
+                         "learner_wait_ms_per_agent_step": med(totals["steady_learner_ms"])},
+        "notes": "env_s: host time in env.step (render + physics); learner_wait_s: host time in act + update "
+                 "dispatch, i.e. waiting for the device (the update overlaps env.step); medians over episodes "
+                 "with exactly one update per agent step.",
+    }
+    (Path(run_dir) / "timing.json").write_text(json.dumps(out, indent=2))
 
 
 def eval_csv_last_step(run_dir) -> int | None:
