@@ -82,7 +82,7 @@ def evaluate(state, envs, record: bool):
     obs = np.stack([e.reset() for e in envs])
     returns = np.zeros(len(envs))
     done = np.zeros(len(envs), bool)
-    frames = [obs[0, ..., -3:]] if record else None
+    frames = [obs[0, ..., -3:].copy()] if record else None
     while not done.all():
         actions = np.asarray(learner.act(state, obs, jax.random.PRNGKey(0), deterministic=True))
         for i, e in enumerate(envs):
@@ -93,15 +93,41 @@ def evaluate(state, envs, record: bool):
             returns[i] += r
             done[i] = d
         if record and not done[0]:
-            frames.append(obs[0, ..., -3:])
+            frames.append(obs[0, ..., -3:].copy())
     return returns, frames
+
+
+def make_envs(cfg: RunConfig):
+    """The training env and `eval_episodes` evaluation envs, each with its own background (disjoint clips)."""
+    if cfg.task.startswith("synthetic"):
+        if cfg.background != "none":
+            raise ValueError("backgrounds need a dm-control task, not the synthetic one")
+        kw = {"episode_agent_steps": cfg.episode_agent_steps}
+        return (make_env(cfg.task, cfg.seed, cfg.action_repeat, **kw),
+                [make_env(cfg.task, cfg.seed + 10_000 + i, cfg.action_repeat, **kw) for i in range(cfg.eval_episodes)])
+    train_bg, eval_bgs = None, [None] * cfg.eval_episodes
+    if cfg.background != "none":
+        from ambs_jax.envs.backgrounds import make_background, make_backgrounds
+
+        kw = {} if cfg.eval_background_source is None else {"eval_source": cfg.eval_background_source}
+        train_bg, first_eval = make_backgrounds(cfg.background, cfg.background_source, seed=cfg.seed,
+                                                allow_overlap=cfg.allow_background_overlap, **kw)
+        eval_source = cfg.eval_background_source if cfg.eval_background_source is not None else cfg.background_source
+        eval_bgs = [first_eval] + [make_background(cfg.background, "eval", eval_source, seed=cfg.seed + 10_000 + i)
+                                   for i in range(1, cfg.eval_episodes)]
+    env = make_env(cfg.task, cfg.seed, cfg.action_repeat, background=train_bg)
+    evals = [make_env(cfg.task, cfg.seed + 10_000 + i, cfg.action_repeat, background=bg)
+             for i, bg in enumerate(eval_bgs)]
+    return env, evals
 
 
 # ----------------------------------------------------------------------------------------------------------
 # run directory
 # ----------------------------------------------------------------------------------------------------------
 def make_run_dir(cfg: RunConfig) -> Path:
-    name = cfg.run_name or f"{cfg.task}/ambs_{cfg.learner.loss_form}_seed{cfg.seed}_{datetime.now():%Y%m%d-%H%M%S}"
+    bg = "" if cfg.background == "none" else f"_{cfg.background}"
+    name = cfg.run_name or (f"{cfg.task}/ambs_{cfg.learner.loss_form}{bg}_seed{cfg.seed}_"
+                            f"{datetime.now():%Y%m%d-%H%M%S}")
     d = Path(cfg.log_dir) / name
     if (d / "config.json").exists():
         raise FileExistsError(f"run directory {d} already holds a run: pass --resume {d} to continue it, "
@@ -183,10 +209,7 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
     else:
         run_dir = make_run_dir(cfg)
 
-    env_kw = {"episode_agent_steps": cfg.episode_agent_steps} if cfg.task.startswith("synthetic") else {}
-    env = make_env(cfg.task, cfg.seed, cfg.action_repeat, **env_kw)
-    eval_envs = [make_env(cfg.task, cfg.seed + 10_000 + i, cfg.action_repeat, **env_kw)
-                 for i in range(cfg.eval_episodes)]
+    env, eval_envs = make_envs(cfg)
     ar = env.action_repeat
     obs_shape, frame_shape, action_dim = env.observation_shape, env.observation_shape[:2] + (3,), env.action_dim
     total_agent_steps = math.ceil(cfg.env_steps / ar)
@@ -376,6 +399,8 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
             bar.close()
         tb.close()
         ckpt.close()
+        for e in [env, *eval_envs]:
+            e.close()
     say(f"[run] done: {loop['agent_step'] * ar:,} env steps in {loop['wall_time']:.0f} s; "
         f"final eval return {loop['last_eval_return']:.1f}; run dir {run_dir}")  # noqa: E501
     return run_dir

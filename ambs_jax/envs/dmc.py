@@ -422,13 +422,19 @@ class DMCEnv:
         return stack, reward, done
 
     def get_rng_state(self) -> list:
-        """JSON-ready state of the task's random generator (drives every reset), for exact resume."""
+        """JSON-ready state of the task's random generator (drives every reset) and of the background's
+        playback, for exact resume."""
         name, keys, pos, has_gauss, gauss = self._env.task.random.get_state()
-        return [name, np.asarray(keys).tolist(), int(pos), int(has_gauss), float(gauss)]
+        out = {"task": [name, np.asarray(keys).tolist(), int(pos), int(has_gauss), float(gauss)]}
+        if self.background is not None:
+            out["background"] = self.background.state_dict()
+        return out
 
-    def set_rng_state(self, state: list) -> None:
-        name, keys, pos, has_gauss, gauss = state
+    def set_rng_state(self, state: dict) -> None:
+        name, keys, pos, has_gauss, gauss = state["task"]
         self._env.task.random.set_state((name, np.asarray(keys, np.uint32), pos, has_gauss, gauss))
+        if self.background is not None and "background" in state:
+            self.background.load_state_dict(state["background"])
 
     def close(self) -> None:
         for _, r in self._renderers.values():
