@@ -11,6 +11,10 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 LOSS_FORMS = ("official", "paper")
+AGENTS = ("ambs", "sac", "drq", "dbc", "dbc_drq")
+ABLATIONS = ("no_aug", "no_f", "no_c", "fixed_c", "dbc_weights")
+REPRESENTATIONS = ("ambs", "dbc", "none")
+C_MODES = ("learned", "fixed", "dbc")
 
 
 @dataclass(frozen=True)
@@ -20,6 +24,24 @@ class LearnerConfig:
     # --- which maths -----------------------------------------------------------------
     loss_form: Literal["official", "paper"] = "official"
     """'official' reproduces the released code (compares with the paper's curves); 'paper' the printed equations."""
+
+    # --- agent and ablation switches (SPEC §6; presets in `agent_config`) ---------------------------
+    agent: str = "ambs"
+    """the preset this config came from (informational): ambs | sac | drq | dbc | dbc_drq"""
+    ablations: tuple = ()
+    """the AMBS ablations applied by `agent_config` (informational)"""
+    representation: str = "ambs"
+    """representation loss: ambs (meta-learners, eq. 9) | dbc (L1 latent distance) | none (SAC, DrQ)"""
+    distance: str = "meta"
+    """AMBS similarity: meta (learned f_r, f_d) | l1 (L1 latent distance; the 'w/o f' ablation)"""
+    split_embedding: bool = True
+    """phi = [phi_r, phi_d] (AMBS); False: one embedding of `single_embedding_dim` (SAC, DrQ, DBC, 'w/o c')"""
+    single_embedding_dim: int = 50
+    c_mode: str = "learned"
+    """weights of the reward / dynamics parts: learned (softmax(eta), via the critic) | fixed (c = 0.5) |
+    dbc (fixed (1, gamma), as DBC's metric)"""
+    freeze_conv: bool = False
+    """keep the conv trunk as initialised / loaded (transfer experiments)"""
 
     # --- networks (SPEC §2) ---------------------------------------------------------------
     num_filters: int = 32
@@ -62,11 +84,20 @@ class LearnerConfig:
 
     @property
     def embedding_dim(self) -> int:
-        return self.reward_dim + self.dynamics_dim
+        return self.reward_dim + self.dynamics_dim if self.split_embedding else self.single_embedding_dim
+
+    @property
+    def latent_dim(self) -> int:
+        """Size of the dynamics model's latent: phi_d (split) or the whole embedding."""
+        return self.dynamics_dim if self.split_embedding else self.single_embedding_dim
 
     def validate(self) -> "LearnerConfig":
         if self.loss_form not in LOSS_FORMS:
             raise ValueError(f"loss_form={self.loss_form!r} is not one of {LOSS_FORMS}")
+        for name, allowed in (("agent", AGENTS), ("representation", REPRESENTATIONS), ("distance", ("meta", "l1")),
+                              ("c_mode", C_MODES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}={getattr(self, name)!r} is not one of {allowed}")
         for name in ("discount",):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
@@ -82,6 +113,48 @@ class LearnerConfig:
 
     def replace(self, **kw) -> "LearnerConfig":
         return dataclasses.replace(self, **kw)
+
+
+def agent_config(agent: str = "ambs", ablations=(), **overrides) -> LearnerConfig:
+    """The LearnerConfig of an agent of the paper's comparisons (SPEC §6), with AMBS ablations applied.
+
+        ambs     AMBS: augmented critic, [phi_r, phi_d], meta-learners, learned c
+        sac      SAC from pixels: no augmentation, no representation loss, one 50-d embedding
+        drq      DrQ: two augmented views of s and s' (targets averaged), no representation loss, 50-d
+        dbc      DBC: one 50-d embedding, L1 latent distance regressing |dr| + gamma W2(P-hat), no augmentation
+        dbc_drq  DBC with DrQ's augmented critic
+    ablations (AMBS only): no_aug (no random shift), no_f (L1 distances instead of f_r, f_d), no_c (one 100-d
+    embedding, one meta-learner on the summed target), fixed_c (c = 0.5), dbc_weights (weights (1, gamma)).
+    """
+    if agent not in AGENTS:
+        raise ValueError(f"unknown agent {agent!r}; valid agents: {', '.join(AGENTS)}")
+    unknown = [a for a in ablations if a not in ABLATIONS]
+    if unknown:
+        raise ValueError(f"unknown ablation(s) {unknown}; valid ablations: {', '.join(ABLATIONS)}")
+    if ablations and agent != "ambs":
+        raise ValueError(f"ablations {list(ablations)} apply to the ambs agent only, not {agent!r}")
+    kw: dict = {"agent": agent, "ablations": tuple(ablations)}
+    if agent == "sac":
+        kw.update(representation="none", augment=False, split_embedding=False, single_embedding_dim=50)
+    elif agent == "drq":
+        kw.update(representation="none", augment=True, split_embedding=False, single_embedding_dim=50)
+    elif agent in ("dbc", "dbc_drq"):
+        # DBC weighs its transition/reward model loss 1:1 with 0.5 x the bisimulation loss
+        kw.update(representation="dbc", augment=agent == "dbc_drq", split_embedding=False,
+                  single_embedding_dim=50, model_weight=1.0)
+    for a in ablations:
+        if a == "no_aug":
+            kw["augment"] = False
+        elif a == "no_f":
+            kw["distance"] = "l1"
+        elif a == "no_c":
+            kw.update(split_embedding=False, single_embedding_dim=100)
+        elif a == "fixed_c":
+            kw["c_mode"] = "fixed"
+        elif a == "dbc_weights":
+            kw["c_mode"] = "dbc"
+    kw.update(overrides)
+    return LearnerConfig(**kw).validate()
 
 
 def to_dict(cfg) -> dict:
@@ -121,6 +194,8 @@ class RunConfig:
     """one gif of the first evaluation episode per evaluation"""
     episode_agent_steps: int | None = None
     """synthetic tasks only: episode length"""
+    init_encoder: str | None = None
+    """a run directory (or <run>/checkpoints/<step>) whose conv trunk initialises this agent (transfer)"""
     background: str = "none"
     """none | video (DBC natural-video mask) | davis (Distracting-Control skybox); SPEC §5"""
     background_source: str | None = None
@@ -160,6 +235,8 @@ def run_config_from_dict(d: dict) -> RunConfig:
     unknown = sorted(set(d) - known_run) + sorted(f"learner.{k}" for k in set(learner_d) - known_learner)
     if unknown:
         raise ValueError(f"config has fields this version does not know: {unknown}")
+    if "ablations" in learner_d:
+        learner_d["ablations"] = tuple(learner_d["ablations"])
     return RunConfig(**d, learner=LearnerConfig(**learner_d))
 
 

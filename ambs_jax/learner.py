@@ -30,7 +30,6 @@ from ambs_jax.networks import (
     EmbeddingHead,
     MetaLearner,
     RewardDecoder,
-    adaptive_weight,
 )
 
 Params = Any
@@ -65,7 +64,7 @@ def make_networks(cfg: LearnerConfig, action_dim: int) -> Networks:
         ),
         f_r=MetaLearner(cfg.meta_hidden_dim),
         f_d=MetaLearner(cfg.meta_hidden_dim),
-        dyn=DynamicsModel(cfg.dynamics_dim, cfg.model_hidden_dim, cfg.model_sigma_min, cfg.model_sigma_max,
+        dyn=DynamicsModel(cfg.latent_dim, cfg.model_hidden_dim, cfg.model_sigma_min, cfg.model_sigma_max,
                           cfg.layer_norm_eps),
         decoder=RewardDecoder(cfg.model_hidden_dim, cfg.layer_norm_eps),
     )
@@ -163,8 +162,8 @@ def create(cfg: LearnerConfig, obs_shape: tuple, action_dim: int, key: jax.Array
     head = nets.head.init(keys[1], conv)
     encoder = {"trunk": trunk, "head": head, "eta": jnp.zeros((2,), jnp.float32)}
     z = jnp.zeros((1, cfg.embedding_dim), jnp.float32)
-    zr = jnp.zeros((1, cfg.reward_dim), jnp.float32)
-    zd = jnp.zeros((1, cfg.dynamics_dim), jnp.float32)
+    zr = jnp.zeros((1, cfg.reward_dim if cfg.split_embedding else cfg.embedding_dim), jnp.float32)
+    zd = jnp.zeros((1, cfg.latent_dim), jnp.float32)
     critic = {"q": nets.critic.init(keys[2], z, act)}
     actor = nets.actor.init(keys[3], conv)
     model = {
@@ -200,24 +199,36 @@ def create(cfg: LearnerConfig, obs_shape: tuple, action_dim: int, key: jax.Array
 # ----------------------------------------------------------------------------------------------------------
 # the update
 # ----------------------------------------------------------------------------------------------------------
+def _freeze_trunk(grads):
+    """Zero the conv trunk's gradients (Adam then leaves it exactly as it is)."""
+    enc = grads["encoder"]
+    return {**grads, "encoder": {**enc, "trunk": jax.tree_util.tree_map(jnp.zeros_like, enc["trunk"])}}
+
+
 def _soft(target, online, tau):
     return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
 
+def make_views(cfg: LearnerConfig, key, batch: Batch):
+    """Two independently shifted views of s and two of s' -> (2, B, H, W, C) each; the identity without
+    augmentation."""
+    pad = cfg.crop_pad if cfg.augment else 0
+    ka = jax.random.split(key, 4)
+    obs_views = jnp.stack([augment.random_shift(ka[0], batch.obs, pad), augment.random_shift(ka[1], batch.obs, pad)])
+    next_views = jnp.stack([augment.random_shift(ka[2], batch.next_obs, pad),
+                            augment.random_shift(ka[3], batch.next_obs, pad)])
+    return obs_views, next_views
+
+
 def _update(state: TrainState, batch: Batch, schedule_step=None):
     cfg, nets = state.cfg, state.nets
-    rd = cfg.reward_dim
     b = batch.obs.shape[0]
     rng, k_aug, k_target, k_perm, k_model, k_actor = jax.random.split(state.rng, 6)
     sched = state.step if schedule_step is None else jnp.asarray(schedule_step, jnp.int32)
 
     # 1. augmentation: four independent views ----------------------------------------------------------
-    pad = cfg.crop_pad if cfg.augment else 0
-    ka = jax.random.split(k_aug, 4)
-    v1, v2 = augment.random_shift(ka[0], batch.obs, pad), augment.random_shift(ka[1], batch.obs, pad)
-    n1, n2 = augment.random_shift(ka[2], batch.next_obs, pad), augment.random_shift(ka[3], batch.next_obs, pad)
-    obs_views = jnp.stack([v1, v2])
-    next_views = jnp.stack([n1, n2])
+    obs_views, next_views = make_views(cfg, k_aug, batch)
+    v1, n1 = obs_views[0], next_views[0]
 
     # 2. critic -------------------------------------------------------------------------------------------
     target = losses.critic_target(nets, cfg, state.encoder, state.target_encoder, state.target_critic["q"],
@@ -225,28 +236,35 @@ def _update(state: TrainState, batch: Batch, schedule_step=None):
     critic_params = {"encoder": state.encoder, "q": state.critic["q"]}
     (_, c_aux), grads = jax.value_and_grad(losses.critic_loss, has_aux=True)(
         critic_params, nets, cfg, obs_views, batch.action, target)
+    if cfg.freeze_conv:
+        grads = _freeze_trunk(grads)
     updates, critic_opt = critic_optimizer(cfg).update(grads, state.critic_opt, critic_params)
     critic_params = optax.apply_updates(critic_params, updates)
     encoder, critic = critic_params["encoder"], {"q": critic_params["q"]}
 
-    # 3. representation + model (one backward pass, two optimisers) -------------------------------------
-    perm = jax.random.permutation(k_perm, b)
-    rep_params = {"encoder": {"trunk": encoder["trunk"], "head": encoder["head"]}, "model": state.model}
-    (_, r_aux), grads = jax.value_and_grad(losses.representation_loss, has_aux=True)(
-        rep_params, nets, cfg, encoder["eta"], state.actor, obs_views, n1, batch.action, batch.reward, perm,
-        k_model)
-    enc_updates, encoder_opt = encoder_optimizer(cfg).update(grads["encoder"], state.encoder_opt,
-                                                             rep_params["encoder"])
-    new_enc = optax.apply_updates(rep_params["encoder"], enc_updates)
-    encoder = {"trunk": new_enc["trunk"], "head": new_enc["head"], "eta": encoder["eta"]}
-    model_updates, model_opt = model_optimizer(cfg).update(grads["model"], state.model_opt, state.model)
-    model = optax.apply_updates(state.model, model_updates)
+    # 3. representation + model (one backward pass, two optimisers); SAC and DrQ have none --------------
+    if cfg.representation == "none":
+        r_aux, encoder_opt, model_opt, model = {}, state.encoder_opt, state.model_opt, state.model
+    else:
+        perm = jax.random.permutation(k_perm, b)
+        rep_params = {"encoder": {"trunk": encoder["trunk"], "head": encoder["head"]}, "model": state.model}
+        (_, r_aux), grads = jax.value_and_grad(losses.representation_loss, has_aux=True)(
+            rep_params, nets, cfg, encoder["eta"], state.actor, obs_views, n1, batch.action, batch.reward, perm,
+            k_model)
+        if cfg.freeze_conv:
+            grads = _freeze_trunk(grads)
+        enc_updates, encoder_opt = encoder_optimizer(cfg).update(grads["encoder"], state.encoder_opt,
+                                                                 rep_params["encoder"])
+        new_enc = optax.apply_updates(rep_params["encoder"], enc_updates)
+        encoder = {"trunk": new_enc["trunk"], "head": new_enc["head"], "eta": encoder["eta"]}
+        model_updates, model_opt = model_optimizer(cfg).update(grads["model"], state.model_opt, state.model)
+        model = optax.apply_updates(state.model, model_updates)
 
     # 4. actor + temperature, every actor_update_every updates ------------------------------------------
     def actor_step(args):
         actor, actor_opt, log_alpha, alpha_opt = args
         conv, h = losses.encode(nets, encoder, v1)
-        z, _ = losses.critic_input(h, encoder["eta"], rd)
+        z, _ = losses.critic_input(h, encoder["eta"], cfg)
         (_, a_aux), g = jax.value_and_grad(losses.actor_loss, has_aux=True)(
             actor, nets, cfg, conv, z, critic["q"], log_alpha, k_actor)
         upd, actor_opt = actor_optimizer(cfg).update(g, actor_opt, actor)
@@ -284,7 +302,7 @@ def _update(state: TrainState, batch: Batch, schedule_step=None):
         "q1": c_aux["q1"],
         "q2": c_aux["q2"],
         "target_q": jnp.mean(target),
-        "c": adaptive_weight(encoder["eta"]),
+        **({"c": losses.part_weights(encoder["eta"], cfg)[1]} if cfg.split_embedding else {}),
         "alpha": jnp.exp(log_alpha),
         "batch_reward": jnp.mean(batch.reward),
         **{k: v for k, v in r_aux.items()},

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from ambs_jax import bisim
-from ambs_jax.networks import adaptive_weight, weighted_embedding
+from ambs_jax.networks import adaptive_weight
 
 sg = jax.lax.stop_gradient
 
@@ -47,10 +47,25 @@ def encode(nets, enc_params, obs):
     return conv, nets.head.apply(enc_params["head"], conv)
 
 
-def critic_input(h, eta, reward_dim):
-    """The c-weighted critic input [(1 - c) phi_r, c phi_d] and c."""
-    c = adaptive_weight(eta)
-    return weighted_embedding(h, c, reward_dim), c
+def part_weights(eta, cfg):
+    """(w_r, w_d): the weights of the reward and dynamics parts, (1 - c, c) with c = softmax(eta)[1].
+
+    c_mode "fixed" stops eta's gradient (c stays at its initial 0.5); "dbc" uses DBC's fixed (1, gamma).
+    """
+    if cfg.c_mode == "dbc":
+        return jnp.float32(1.0), jnp.float32(cfg.discount)
+    c = adaptive_weight(eta if cfg.c_mode == "learned" else sg(eta))
+    return 1.0 - c, c
+
+
+def critic_input(h, eta, cfg):
+    """The critic's input and the dynamics weight: [w_r phi_r, w_d phi_d] for a split embedding (AMBS), the
+    embedding itself otherwise (SAC, DrQ, DBC, AMBS w/o c; the weight is then reported as nan-free 0)."""
+    if not cfg.split_embedding:
+        return h, jnp.float32(0.0)
+    w_r, w_d = part_weights(eta, cfg)
+    rd = cfg.reward_dim
+    return jnp.concatenate([w_r * h[..., :rd], w_d * h[..., rd:]], axis=-1), w_d
 
 
 def _flat(views):
@@ -72,7 +87,7 @@ def critic_target(nets, cfg, enc_params, target_enc, target_q, actor_params, log
     conv_online = nets.trunk.apply(enc_params["trunk"], flat)
     next_action, next_log_prob = policy(nets, actor_params, conv_online, key)
     _, h_bar = encode(nets, target_enc, flat)
-    z_bar, _ = critic_input(h_bar, target_enc["eta"], cfg.reward_dim)
+    z_bar, _ = critic_input(h_bar, target_enc["eta"], cfg)
     q_bar = jnp.min(nets.critic.apply(target_q, z_bar, next_action), axis=0)
     value = q_bar - jnp.exp(log_alpha) * next_log_prob
     value = jnp.mean(value.reshape(v, b), axis=0)
@@ -89,7 +104,7 @@ def critic_loss(critic_params, nets, cfg, obs_views, action, target):
     v, b = obs_views.shape[:2]
     enc = critic_params["encoder"]
     _, h = encode(nets, enc, _flat(obs_views))
-    z, c = critic_input(h, enc["eta"], cfg.reward_dim)
+    z, c = critic_input(h, enc["eta"], cfg)
     q = nets.critic.apply(critic_params["q"], z, jnp.tile(action, (v, 1)))  # (2, V * B)
     err = q - jnp.tile(target, v)[None]
     loss = 0.5 * jnp.sum(jnp.mean(jnp.square(err), axis=-1))
@@ -117,23 +132,27 @@ def representation_loss(
     terms (= 1/4 of the per-sample sum of the four terms). The paper form is the plain batch mean of eq. 9.
     """
     form = cfg.loss_form
-    rd = cfg.reward_dim
     enc, model = rep_params["encoder"], rep_params["model"]
-    c = sg(adaptive_weight(eta))
+    c = sg(part_weights(eta, cfg)[1])
+    ld = cfg.latent_dim
 
     b = obs_views.shape[1]
     conv, h = encode(nets, enc, _flat(obs_views))
     h1, h2 = h[:b], h[b:]
-    if form == "official":
+    if cfg.representation == "dbc":
+        rep, aux = dbc_loss(model, nets, cfg, h1, perm, reward, action)
+        target_action = None
+    elif form == "official":
         mean, _ = nets.actor.apply(actor_params, sg(conv[:b]))
         target_action = sg(jnp.tanh(mean))  # the policy's deterministic action at s_i (view 1)
     else:
         target_action = action  # the buffer action a_i
-    rep, aux = meta_learner_loss(model, nets, cfg, c, h1, h2, perm, reward, target_action)
+    if cfg.representation == "ambs":
+        rep, aux = meta_learner_loss(model, nets, cfg, c, h1, h2, perm, reward, target_action)
 
     _, h_next = encode(nets, enc, next_obs)
-    next_latent = sg(h_next[:, rd:])  # phi_d(s'^1): online encoder, stopped
-    zd1 = h1[:, rd:]
+    next_latent = sg(h_next[:, -ld:])  # phi_d(s'^1): online encoder, stopped
+    zd1 = h1[:, -ld:]
     m_loss, m_aux = model_loss(model, nets, cfg, zd1 if form == "official" else sg(zd1), action, next_latent,
                                reward, key)
     if form == "official":
@@ -144,45 +163,72 @@ def representation_loss(
 
 
 def meta_learner_loss(model_params, nets, cfg, c, h1, h2, perm, reward, target_action):
-    """l(Theta) of eq. 9 from the embeddings h1 = phi(s^1), h2 = phi(s^2) (B, 100) and the weight c (stopped).
+    """l(Theta) of eq. 9 from the embeddings h1 = phi(s^1), h2 = phi(s^2) (B, D) and the weight c (stopped).
 
-    The dynamics target uses P-hat(phi_d(s_i^1), target_action_i) under stop-gradient.
+    The dynamics target uses P-hat(phi_d(s_i^1), target_action_i) under stop-gradient. Ablations: distance
+    "l1" replaces f(x, y) by ||x - y||_1 ("w/o f"); an unsplit embedding uses ONE meta-learner (f_r) on the
+    whole phi regressing the summed target R + D ("w/o c"); c_mode "dbc" weighs the parts (1, gamma).
     """
     form = cfg.loss_form
     rd = cfg.reward_dim
-    w_r, w_d = 1.0 - c, c
-    zr1, zd1, zr2, zd2 = h1[:, :rd], h1[:, rd:], h2[:, :rd], h2[:, rd:]
+    split = cfg.split_embedding
+    if cfg.c_mode == "dbc":
+        w_r, w_d = 1.0, cfg.discount
+    else:
+        w_r, w_d = 1.0 - c, c
+    zd1 = h1[:, rd:] if split else h1
 
     mu, sigma = nets.dyn.apply(model_params["dyn"], sg(zd1), sg(target_action))
     r_target = sg(bisim.reward_target(reward, reward[perm], form))
     d_target = sg(bisim.dynamics_target(mu, sigma, mu[perm], sigma[perm], form, cfg.discount))
 
-    fr1 = nets.f_r.apply(model_params["f_r"], zr1, zr1[perm])
-    fd1 = nets.f_d.apply(model_params["f_d"], zd1, zd1[perm])
-    if form == "official":
-        xr, xd = zr1[perm], zd1[perm]
-    else:
-        xr, xd = zr2[perm], zd2[perm]
-    fr2 = nets.f_r.apply(model_params["f_r"], xr, zr2)
-    fd2 = nets.f_d.apply(model_params["f_d"], xd, zd2)
+    def f(name, x, y):
+        if cfg.distance == "l1":
+            return jnp.sum(jnp.abs(x - y), axis=-1)
+        out = getattr(nets, name).apply(model_params[name], x, y)
+        return jnp.square(out) if form == "official" else out
 
     if form == "official":
-        fr1, fd1, fr2, fd2 = (jnp.square(f) for f in (fr1, fd1, fr2, fd2))
-        sq = lambda w, f, t: jnp.square(w * f - w * t)  # noqa: E731
+        sq = lambda w, f_, t: jnp.square(w * f_ - w * t)  # noqa: E731
     else:
-        sq = lambda w, f, t: w * jnp.square(f - t)  # noqa: E731
-    per_sample = sq(w_r, fr1, r_target) + sq(w_d, fd1, d_target) + sq(w_r, fr2, r_target) + sq(w_d, fd2, d_target)
-    rep = jnp.mean(per_sample) * (0.25 if form == "official" else 1.0)
-    aux = {
-        "representation_loss": rep,
-        "reward_target": jnp.mean(r_target),
-        "dynamics_target": jnp.mean(d_target),
-        "f_r": 0.5 * jnp.mean(fr1 + fr2),
-        "f_d": 0.5 * jnp.mean(fd1 + fd2),
-        "phi_r_norm": jnp.mean(jnp.abs(zr1)),  # mean |phi_r| (the paper's norm plot)
-        "phi_d_norm": jnp.mean(jnp.abs(zd1)),
-    }
+        sq = lambda w, f_, t: w * jnp.square(f_ - t)  # noqa: E731
+
+    def second(z1, z2):  # the "symmetric" half's first argument: phi(s_j^1) official, phi(s_j^2) paper
+        return (z1 if form == "official" else z2)[perm]
+
+    if split:
+        zr1, zr2, zd2 = h1[:, :rd], h2[:, :rd], h2[:, rd:]
+        fr1, fd1 = f("f_r", zr1, zr1[perm]), f("f_d", zd1, zd1[perm])
+        fr2, fd2 = f("f_r", second(zr1, zr2), zr2), f("f_d", second(zd1, zd2), zd2)
+        per_sample = (sq(w_r, fr1, r_target) + sq(w_d, fd1, d_target)
+                      + sq(w_r, fr2, r_target) + sq(w_d, fd2, d_target))
+        norms = {"phi_r_norm": jnp.mean(jnp.abs(zr1)),  # mean |phi_r| (the paper's norm plot)
+                 "phi_d_norm": jnp.mean(jnp.abs(zd1)),
+                 "f_r": 0.5 * jnp.mean(fr1 + fr2), "f_d": 0.5 * jnp.mean(fd1 + fd2)}
+        scale = 0.25  # official: 1/2 mean over 2B of the reward terms + 1/2 mean over 2B of the dynamics terms
+    else:
+        target = r_target + d_target
+        f1, f2 = f("f_r", h1, h1[perm]), f("f_r", second(h1, h2), h2)
+        per_sample = sq(1.0, f1, target) + sq(1.0, f2, target)
+        norms = {"phi_norm": jnp.mean(jnp.abs(h1)), "f": 0.5 * jnp.mean(f1 + f2)}
+        scale = 0.5
+    rep = jnp.mean(per_sample) * (scale if form == "official" else 1.0)
+    aux = {"representation_loss": rep, "reward_target": jnp.mean(r_target), "dynamics_target": jnp.mean(d_target),
+           **norms}
     return rep, aux
+
+
+def dbc_loss(model_params, nets, cfg, h, perm, reward, action):
+    """DBC (Zhang et al. 2021): mean[(||phi_i - phi_j||_1 - |r_i - r_j| - gamma W2(P-hat_i, P-hat_j))^2].
+
+    P-hat takes the stopped embedding and the buffer action; the target is stopped.
+    """
+    mu, sigma = nets.dyn.apply(model_params["dyn"], sg(h), action)
+    target = sg(jnp.abs(reward - reward[perm]) + cfg.discount * bisim.w2(mu, sigma, mu[perm], sigma[perm]))
+    dist = jnp.sum(jnp.abs(h - h[perm]), axis=-1)
+    loss = jnp.mean(jnp.square(dist - target))
+    return loss, {"representation_loss": loss, "bisim_target": jnp.mean(target), "latent_l1": jnp.mean(dist),
+                  "phi_norm": jnp.mean(jnp.abs(h))}
 
 
 def model_loss(model_params, nets, cfg, latent, action, next_latent, reward, key):

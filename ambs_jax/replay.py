@@ -18,7 +18,6 @@ All functions are pure; `insert*` are jitted with the buffer donated (in-place o
 """
 from __future__ import annotations
 
-from functools import partial
 
 import jax
 import jax.numpy as jnp

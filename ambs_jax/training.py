@@ -14,7 +14,6 @@ import math
 import signal
 import time
 from datetime import datetime
-from functools import partial
 from pathlib import Path
 
 import jax
@@ -126,7 +125,8 @@ def make_envs(cfg: RunConfig):
 # ----------------------------------------------------------------------------------------------------------
 def make_run_dir(cfg: RunConfig) -> Path:
     bg = "" if cfg.background == "none" else f"_{cfg.background}"
-    name = cfg.run_name or (f"{cfg.task}/ambs_{cfg.learner.loss_form}{bg}_seed{cfg.seed}_"
+    abl = "".join(f"-{a}" for a in cfg.learner.ablations)
+    name = cfg.run_name or (f"{cfg.task}/{cfg.learner.agent}{abl}_{cfg.learner.loss_form}{bg}_seed{cfg.seed}_"
                             f"{datetime.now():%Y%m%d-%H%M%S}")
     d = Path(cfg.log_dir) / name
     if (d / "config.json").exists():
@@ -134,6 +134,18 @@ def make_run_dir(cfg: RunConfig) -> Path:
                               f"or another --run-name")
     d.mkdir(parents=True, exist_ok=True)
     return d
+
+
+def _remove_empty_dirs(d: Path, stop_at: Path) -> None:
+    """rmdir `d` and its parents below `stop_at` while they are empty."""
+    stop_at = stop_at.absolute()
+    d = d.absolute()
+    while d != stop_at and stop_at in d.parents:
+        try:
+            d.rmdir()
+        except OSError:
+            return
+        d = d.parent
 
 
 def load_run_config(run_dir) -> RunConfig:
@@ -209,7 +221,12 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
     else:
         run_dir = make_run_dir(cfg)
 
-    env, eval_envs = make_envs(cfg)
+    try:
+        env, eval_envs = make_envs(cfg)
+    except BaseException:
+        if resume is None:  # a refused input (say a background source without frames) leaves no empty run dir
+            _remove_empty_dirs(run_dir, stop_at=Path(cfg.log_dir))
+        raise
     ar = env.action_repeat
     obs_shape, frame_shape, action_dim = env.observation_shape, env.observation_shape[:2] + (3,), env.action_dim
     total_agent_steps = math.ceil(cfg.env_steps / ar)
@@ -223,6 +240,9 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
     key = jax.random.PRNGKey(cfg.seed)
     k_learner, k_act = jax.random.split(key)
     state = learner.create(cfg.learner, obs_shape, action_dim, k_learner)
+    if cfg.init_encoder and resume is None:
+        state = load_conv_trunk(state, cfg.init_encoder)
+        say(f"[run] conv trunk initialised from {cfg.init_encoder}" + (" (frozen)" if cfg.learner.freeze_conv else ""))
     buffer = replay.init(capacity, frame_shape, action_dim, env.max_episode_agent_steps, verbose=not quiet)
     names = metric_names(state, obs_shape, action_dim)
     np_rng = np.random.default_rng(cfg.seed)
@@ -325,9 +345,9 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
                 loop["agent_step"] = step + 1
                 if bar is not None:
                     bar.update(ar)
-                if stop.signal is not None:
+                if stop.signal is not None and not done:  # at an episode's end: log the episode first (below)
                     loop["wall_time"] = time.time() - wall0
-                    checkpoint(mid_episode=not done)
+                    checkpoint(mid_episode=True)
                     say(f"[run] checkpoint written at agent step {loop['agent_step']:,}; resume with "
                         f"--resume {run_dir}")
                     return run_dir
@@ -381,6 +401,11 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
                     checkpoint()
                     totals["checkpoint_s"] += time.time() - tc
                     loop["next_checkpoint"] = (env_step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+                if stop.signal is not None and loop["agent_step"] < total_agent_steps:
+                    checkpoint()
+                    say(f"[run] checkpoint written at agent step {loop['agent_step']:,}; resume with "
+                        f"--resume {run_dir}")
+                    return run_dir
                 if stop_after is not None and env_step >= stop_after and loop["agent_step"] < total_agent_steps:
                     checkpoint()
                     say(f"[run] stopped after {env_step:,} env steps (--stop-after); resume with --resume {run_dir}")
@@ -404,6 +429,30 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
     say(f"[run] done: {loop['agent_step'] * ar:,} env steps in {loop['wall_time']:.0f} s; "
         f"final eval return {loop['last_eval_return']:.1f}; run dir {run_dir}")  # noqa: E501
     return run_dir
+
+
+def load_conv_trunk(state, source) -> "learner.TrainState":
+    """Copy the conv trunk of another run's checkpoint (run dir or <run>/checkpoints/<step>) into `state`'s
+    online and target encoders (transfer, SPEC §6)."""
+    path, step = Path(source), None
+    if path.parent.name == "checkpoints" and path.name.isdigit():
+        step, path = int(path.name), path.parent.parent
+    src_cfg = load_run_config(path)
+    template = learner.create(src_cfg.learner, state.obs_shape, state.action_dim, jax.random.PRNGKey(0))
+    if jax.tree_util.tree_structure(template.encoder["trunk"]) != jax.tree_util.tree_structure(state.encoder["trunk"]):
+        raise ResumeError(f"{source}: its conv trunk has another structure than this agent's")
+    ck = Checkpointer(path / "checkpoints")
+    try:
+        src, _, _ = ck.restore(template, step=step)
+    finally:
+        ck.close()
+    trunk = src.encoder["trunk"]
+    for a, b in zip(jax.tree_util.tree_leaves(trunk), jax.tree_util.tree_leaves(state.encoder["trunk"])):
+        if a.shape != b.shape:
+            raise ResumeError(f"{source}: conv trunk shapes differ ({a.shape} vs {b.shape})")
+    copy = lambda t: jax.tree_util.tree_map(jnp.array, t)  # noqa: E731
+    return state.replace(encoder={**state.encoder, "trunk": copy(trunk)},
+                         target_encoder={**state.target_encoder, "trunk": copy(trunk)})
 
 
 def write_timing(run_dir, cfg, ar, totals, wall_s):

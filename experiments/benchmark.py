@@ -36,7 +36,11 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ambs_jax import learner, replay  # noqa: E402
+from ambs_jax import config as _config  # noqa: E402
 from ambs_jax.config import LOSS_FORMS, LearnerConfig  # noqa: E402
+
+# agent presets (sac, drq, dbc, ...) where this version of the library has them; else AMBS only
+AGENTS = tuple(getattr(_config, "AGENTS", ("ambs",))) if hasattr(_config, "agent_config") else ("ambs",)
 
 OBS_SHAPE = (84, 84, 9)  # cheetah_run: 3 stacked 84 x 84 RGB frames
 FRAME_SHAPE = (84, 84, 3)
@@ -64,7 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.benchmark", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     a = p.add_argument
-    a("--agent", default="ambs", choices=["ambs"], help="which agent's update to time (only 'ambs' for now)")
+    a("--agent", default="ambs", choices=list(AGENTS),
+      help="which agent's update to time (default ambs)" + ("; others via ambs_jax.config.agent_config"
+                                                            if len(AGENTS) > 1 else ": the only one for now"))
     a("--loss-form", default="official", choices=list(LOSS_FORMS),
       help="'official' = the released code's maths (default), 'paper' = the printed equations")
     a("--precision", default="float32", choices=["float32", "bfloat16"],
@@ -265,7 +271,6 @@ def bench_update(state, batch_size: int, k: int, ns, key, flops_k1: float | None
         "xla_memory": xla_memory(compiled),
         "metrics_finite": finite,
     }
-    del batch, compiled, lowered
     return rec, carry["state"], flops
 
 
@@ -298,8 +303,8 @@ def bench_replay(ns, key) -> dict:
     cap = max(ns.replay_capacity, FRAME_STACK + 2)
     min_len = min(EPISODE_AGENT_STEPS, cap)
     buf = replay.init(cap, FRAME_SHAPE, ACTION_DIM, min_len, FRAME_STACK)
-    k_fill, k_frame, k_sample = jax.random.split(key, 3)
-    buf = prefill(buf, k_fill, cap)
+    buf = prefill(buf, key, cap)
+    k_sample = jax.random.key(ns.seed + 1)  # a threefry key, as the training loop samples with
     rng = np.random.default_rng(ns.seed)
     obs = rng.integers(0, 256, OBS_SHAPE, dtype=np.uint8)  # the training loop passes obs[..., -3:] (numpy)
     buf = replay.start_episode(buf, obs[..., -3:])
@@ -356,7 +361,6 @@ def bench_replay(ns, key) -> dict:
                 "with device-resident inputs; sample_ms: jitted replay.sample (uniform indices + gather of "
                 "(B, 84, 84, 9) obs and next obs) incl. dispatch",
     }
-    del carry, b, buf
     return rec
 
 
@@ -400,8 +404,8 @@ def plot(result: dict, path: str) -> None:
     recs = result["records"]
     bss = sorted({r["batch_size"] for r in recs})
     ks = sorted({r["fused_k"] for r in recs})
-    width = 0.8 / len(ks)
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(bss) * len(ks) + 2.5), 4.5))
+    width = min(0.8, 0.3 * len(ks)) / len(ks)
+    fig, ax = plt.subplots(figsize=(max(6.5, 1.2 * len(bss) * len(ks) + 3.0), 5.0))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for j, k in enumerate(ks):
         xs, ys = [], []
@@ -413,7 +417,7 @@ def plot(result: dict, path: str) -> None:
         bars = ax.bar(xs, ys, width * 0.95, label=f"K={k}" + (" (plain jit)" if k == 1 else " fused (lax.scan)"),
                       color=colors[j % len(colors)])
         for b, y in zip(bars, ys):
-            ax.annotate(f"{y:.3g}", (b.get_x() + b.get_width() / 2, y), ha="center", va="bottom", fontsize=8,
+            ax.annotate(f"{y:.3g} ms", (b.get_x() + b.get_width() / 2, y), ha="center", va="bottom", fontsize=8,
                         xytext=(0, 2), textcoords="offset points")
     ax.set_yscale("log")
     ax.axhline(TARGET_MS_B128, color="crimson", ls="--", lw=1.2, label=f"target {TARGET_MS_B128} ms/update @ B=128")
@@ -421,6 +425,7 @@ def plot(result: dict, path: str) -> None:
                label=f"released PyTorch, H200, B=128: {REFERENCE['ms_per_update']:.0f} ms")
     ys_all = [r["ms_per_update"] for r in recs] + [TARGET_MS_B128, REFERENCE["ms_per_update"]]
     ax.set_ylim(min(ys_all) / 2.5, max(ys_all) * 3.0)
+    ax.set_xlim(-0.6, len(bss) - 0.4)
     ax.set_xticks(range(len(bss)))
     ax.set_xticklabels([str(b) for b in bss])
     ax.set_xlabel("batch size")
@@ -428,8 +433,8 @@ def plot(result: dict, path: str) -> None:
     cfg = result["config"]
     ax.set_title(f"AMBS update cost on {result['device_kind']}\n({cfg['loss_form']} losses, {cfg['precision']}"
                  f"{', tiny net' if cfg['tiny_net'] else ''}; median of {cfg['windows']} windows)", fontsize=10)
-    ax.legend(fontsize=8, loc="upper left")
-    ax.grid(axis="y", which="both", alpha=0.3)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, frameon=False)
+    ax.grid(axis="y", which="major", alpha=0.3)
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -457,9 +462,12 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else list(argv)
     ns = resolve(build_parser().parse_args(args))
     dev = jax.devices()[0]
-    cfg = LearnerConfig(loss_form=ns.loss_form, **(TINY_NET if ns.tiny_net else {})).validate()
-    key = jax.random.key(ns.seed)
-    k_state, k_data, k_replay = jax.random.split(key, 3)
+    kw = dict(loss_form=ns.loss_form, **(TINY_NET if ns.tiny_net else {}))
+    cfg = (_config.agent_config(ns.agent, **kw) if hasattr(_config, "agent_config")
+           else LearnerConfig(**kw).validate())
+    k_state = jax.random.key(ns.seed)
+    # synthetic data from XLA's RngBitGenerator: compiles in < 1 s on CPU (threefry takes ~4 s per shape)
+    k_data, k_replay = jax.random.split(jax.random.key(ns.seed, impl="rbg"))
 
     records = []
     for bs in ns.batch_sizes:

@@ -30,6 +30,16 @@ def build_parser() -> argparse.ArgumentParser:
     a("--seed", type=int, help=f"random seed (default {d.seed})")
     a("--env-steps", type=int, help=f"total ENVIRONMENT steps (default {d.env_steps:,})")
     a("--action-repeat", type=int, help="override the task's action repeat (default: the task preset)")
+    a("--agent", choices=["ambs", "sac", "drq", "dbc", "dbc_drq"],
+      help="ambs (default) | sac (pixels, no aug, no representation loss) | drq (augmented critic) | dbc "
+           "(L1 bisimulation, no aug) | dbc_drq (DBC + DrQ's critic)")
+    a("--ablation", action="append", choices=["no_aug", "no_f", "no_c", "fixed_c", "dbc_weights"],
+      help="AMBS ablation, repeatable: no_aug (no random shift), no_f (L1 distance instead of the meta-learners), "
+           "no_c (one embedding, one meta-learner on the summed target), fixed_c (c = 0.5), dbc_weights "
+           "(weights fixed at (1, gamma))")
+    a("--init-encoder", metavar="RUN_OR_CHECKPOINT",
+      help="initialise the conv trunk from another run (transfer, e.g. a walker_walk run for walker_run)")
+    a("--freeze-conv", dest="freeze_conv", action="store_true", help="keep the conv trunk fixed (with --init-encoder)")
     a("--loss-form", choices=["official", "paper"],
       help="'official' = the released code's maths (default), 'paper' = the printed equations")
     a("--batch-size", type=int, help=f"batch size (default {d.batch_size})")
@@ -64,17 +74,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-LEARNER_FLAGS = {"loss_form"}
+LEARNER_FLAGS = {"loss_form", "freeze_conv"}
+PRESET_FLAGS = {"agent", "ablation"}
 SESSION_FLAGS = {"resume", "progress", "stop_after"}
 
 
 def config_from_args(ns: dict, base=None):
     from ambs_jax.config import RunConfig
 
+    from ambs_jax.config import agent_config
+
     base = base or RunConfig()
-    run_kw = {k: v for k, v in ns.items() if k not in LEARNER_FLAGS | SESSION_FLAGS}
+    run_kw = {k: v for k, v in ns.items() if k not in LEARNER_FLAGS | SESSION_FLAGS | PRESET_FLAGS}
     learner_kw = {k: v for k, v in ns.items() if k in LEARNER_FLAGS}
-    return dataclasses.replace(base, **run_kw, learner=dataclasses.replace(base.learner, **learner_kw))
+    if PRESET_FLAGS & set(ns):
+        agent = ns.get("agent", base.learner.agent)
+        abl = tuple(ns.get("ablation", base.learner.ablations))
+        lc = agent_config(agent, abl, **learner_kw)
+    else:
+        lc = dataclasses.replace(base.learner, **learner_kw)
+    return dataclasses.replace(base, **run_kw, learner=lc)
 
 
 def main(argv=None) -> int:

@@ -57,7 +57,7 @@ def test_actor_loss_leaves_conv_unchanged_and_critic_loss_moves_eta(state0):
     # actor loss: gradients only w.r.t. the actor's own params; the conv output is stopped inside
     def actor_obj(enc, actor):
         conv, h = losses.encode(nets, enc, batch.obs)
-        z, _ = losses.critic_input(h, enc["eta"], 50)
+        z, _ = losses.critic_input(h, enc["eta"], cfg)
         return losses.actor_loss(actor, nets, cfg, conv, z, s.critic["q"], s.log_alpha, jax.random.PRNGKey(0))[0]
 
     g_enc, g_actor = jax.grad(actor_obj, argnums=(0, 1))(s.encoder, s.actor)

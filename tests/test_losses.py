@@ -158,7 +158,7 @@ def test_actor_and_alpha_losses_match_numpy():
     nets = state.nets
     key = jax.random.PRNGKey(11)
     conv, h = losses.encode(nets, state.encoder, batch.obs)
-    z, _ = losses.critic_input(h, state.encoder["eta"], 50)
+    z, _ = losses.critic_input(h, state.encoder["eta"], cfg)
     loss, aux = losses.actor_loss(state.actor, nets, cfg, conv, z, state.critic["q"], state.log_alpha, key)
     chex.assert_shape([loss, aux["log_prob"]], [(), (B,)])
     noise = np.asarray(jax.random.normal(key, (B, A)), np.float64)
