@@ -1,0 +1,375 @@
+"""Reliability: interrupted runs resume without loss, bad input is refused clearly, divergence is caught.
+
+Already covered elsewhere (not repeated here): an unknown task lists the valid ones and a resume with another
+config names the differing field (test_training.py); a GL backend that cannot start (test_envs.py); background
+sources at the library level (test_backgrounds.py).
+
+Tiny runs on the synthetic pixel task: 20 agent steps (40 env steps) an episode, seed_steps 40 agent steps, so
+learning starts at agent step 40 = env step 80 with 40 catch-up updates, then one update per agent step.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ambs_jax
+from ambs_jax import learner, training
+from ambs_jax import checkpoint as checkpoint_mod
+from ambs_jax.checkpoint import CheckpointError, Checkpointer
+from ambs_jax.config import RunConfig, to_dict
+from ambs_jax.logging import read_csv
+from experiments import run
+from tests.conftest import tiny_config
+
+REPO = Path(__file__).resolve().parents[1]
+LOSSES = ("critic_loss", "actor_loss", "representation_loss", "model_loss")
+
+
+def tiny(tmp_path, **kw) -> RunConfig:
+    base = dict(task="synthetic", seed=0, env_steps=240, seed_steps=40, batch_size=8, eval_every=0,
+                eval_episodes=1, checkpoint_every=80, log_dir=str(tmp_path), run_name="r", episode_agent_steps=20,
+                video=False, learner=tiny_config())
+    base.update(kw)
+    return RunConfig(**base)
+
+
+def complete_steps(run_dir: Path) -> list[int]:
+    """Checkpoint steps orbax has finished (renamed from its temporary directory, commit marker written)."""
+    d = run_dir / "checkpoints"
+    if not d.is_dir():
+        return []
+    return sorted(int(p.name) for p in d.iterdir() if p.name.isdigit() and (p / "commit_success.txt").exists())
+
+
+def csv_env_steps(path: Path) -> list[int]:
+    """env_step of each complete row of a CSV that another process may be appending to."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        return []
+    lines = text.split("\n")[1:-1]  # drop the header and the (possibly partial) text after the last newline
+    return [int(line.split(",", 1)[0]) for line in lines if line]
+
+
+def restore_final(run_dir: Path, cfg: RunConfig):
+    template = learner.create(cfg.learner, (84, 84, 9), 6, jax.random.PRNGKey(0))
+    ck = Checkpointer(run_dir / "checkpoints")
+    try:
+        latest = ck.latest_step()
+        state, loop, _ = ck.restore(template)
+    finally:
+        ck.close()
+    return latest, state, loop
+
+
+# ----------------------------------------------------------------------------------------------------------
+# a training process, killed or stopped
+# ----------------------------------------------------------------------------------------------------------
+DRIVER = """\
+import json, sys
+from ambs_jax import training
+from ambs_jax.config import run_config_from_dict
+cfg = run_config_from_dict(json.loads(open(sys.argv[1]).read()))
+training.train(cfg, progress=False)
+"""
+
+
+class Driver:
+    """`training.train(cfg)` in a child process (the CLI's full-size network is too slow on a CPU)."""
+
+    def __init__(self, tmp_path: Path, cfg: RunConfig):
+        (tmp_path / "cfg.json").write_text(json.dumps(to_dict(cfg)))
+        (tmp_path / "driver.py").write_text(DRIVER)
+        self.log_path = tmp_path / "driver.log"
+        self.log = open(self.log_path, "w")
+        env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
+        env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
+        self.proc = subprocess.Popen([sys.executable, str(tmp_path / "driver.py"), str(tmp_path / "cfg.json")],
+                                     cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT, env=env)
+
+    def output(self) -> str:
+        self.log.flush()
+        return self.log_path.read_text()
+
+    def wait_for(self, cond, what: str, timeout: float = 300.0):
+        t0 = time.time()
+        while time.time() - t0 < timeout:
+            value = cond()
+            if value:
+                return value
+            if self.proc.poll() is not None:
+                raise AssertionError(f"training process exited ({self.proc.returncode}) before {what}:\n"
+                                     f"{self.output()[-3000:]}")
+            time.sleep(0.01)
+        raise AssertionError(f"timed out waiting for {what}:\n{self.output()[-3000:]}")
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.log.close()
+
+
+@pytest.fixture
+def driver():
+    made = []
+
+    def start(tmp_path, cfg):
+        made.append(Driver(tmp_path, cfg))
+        return made[-1]
+
+    yield start
+    for d in made:
+        d.close()
+
+
+def test_sigkill_mid_run_then_resume_loses_nothing(tmp_path, driver):
+    cfg = tiny(tmp_path)
+    d = tmp_path / "r"
+    child = driver(tmp_path, cfg)
+
+    # kill once a checkpoint exists AND train.csv holds a row the checkpoint does not: the resume must drop it
+    def ahead_of_checkpoint():
+        steps, rows = complete_steps(d), csv_env_steps(d / "train.csv")
+        return bool(steps and rows and rows[-1] > 2 * steps[-1])
+
+    child.wait_for(ahead_of_checkpoint, "a checkpoint and a later train.csv row")
+    os.kill(child.proc.pid, signal.SIGKILL)
+    assert child.proc.wait(timeout=60) == -signal.SIGKILL
+    ckpt_env_step = 2 * complete_steps(d)[-1]
+    rows_at_kill = csv_env_steps(d / "train.csv")
+    assert rows_at_kill[-1] > ckpt_env_step
+
+    training.train(cfg, resume=d, progress=False, quiet=True)
+    train = read_csv(d / "train.csv")
+    # every episode exactly once: no row duplicated by the replayed stretch, none missing
+    np.testing.assert_array_equal(train["env_step"], np.arange(40, 241, 40))
+    np.testing.assert_array_equal(train["agent_step"], train["env_step"] / 2)
+    # training went on after the kill point: updates every episode, finite losses
+    after = train["env_step"] > ckpt_env_step
+    assert after.any() and np.all(train["n_updates"][after] > 0)
+    for col in LOSSES:
+        assert np.all(np.isfinite(train[col][after])), col
+    # the step counters: final checkpoint at the final agent step, exactly one update per learning agent step
+    latest, state, loop = restore_final(d, cfg)
+    assert latest == loop["agent_step"] == 120
+    assert int(state.step) == 40 + (120 - 41)  # 40 catch-up at agent step 40, then one each for 41..119
+    assert sum(train["n_updates"]) == int(state.step)
+
+
+def test_sigterm_checkpoints_exits_cleanly_and_resumes(tmp_path, driver):
+    cfg = tiny(tmp_path, env_steps=200)
+    d = tmp_path / "r"
+    child = driver(tmp_path, cfg)
+    child.wait_for(lambda: complete_steps(d), "the first checkpoint")
+    child.proc.send_signal(signal.SIGTERM)
+    rc = child.proc.wait(timeout=240)
+    out = child.output()
+    assert rc == 0, out
+    assert "received SIGTERM" in out and f"resume with --resume {d}" in out, out
+    stopped_at = complete_steps(d)[-1]
+    assert stopped_at >= 40
+    rows_at_stop = csv_env_steps(d / "train.csv")
+    assert rows_at_stop and rows_at_stop[-1] <= 2 * stopped_at
+
+    training.train(cfg, resume=d, progress=False, quiet=True)
+    train = read_csv(d / "train.csv")
+    steps = train["env_step"]
+    assert list(steps[:len(rows_at_stop)]) == rows_at_stop  # the rows before the stop are kept as they were
+    assert np.all(np.diff(steps) > 0) and steps[-1] <= 200  # no duplicates, in order
+    after = steps > 2 * stopped_at
+    assert after.any() and np.all(train["n_updates"][after] > 0)
+    for col in LOSSES:
+        assert np.all(np.isfinite(train[col][after])), col
+    latest, state, loop = restore_final(d, cfg)
+    assert latest == loop["agent_step"] == 100
+    assert int(state.step) == 40 + (100 - 41)  # no update lost or repeated across the stop
+
+
+class _SignalAtStep:
+    """The training env, sending this process SIGTERM right after its `n`-th step."""
+
+    def __init__(self, env, n: int):
+        self._env, self._n, self._calls = env, n, 0
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def step(self, action):
+        out = self._env.step(action)
+        self._calls += 1
+        if self._calls == self._n:
+            signal.raise_signal(signal.SIGTERM)
+        return out
+
+
+def test_signal_on_an_episodes_last_step_keeps_that_episode(tmp_path, monkeypatch):
+    """A stop request that lands on the step ending an episode logs the episode before checkpointing."""
+    real = training.make_envs
+    monkeypatch.setattr(training, "make_envs", lambda cfg: (lambda e: (_SignalAtStep(e[0], 40), e[1]))(real(cfg)))
+    cfg = tiny(tmp_path, env_steps=120, checkpoint_every=0)
+    d = training.train(cfg, progress=False, quiet=True)
+    assert csv_env_steps(d / "train.csv") == [40, 80]  # the episode ending at the signal is in the log
+    ck = Checkpointer(d / "checkpoints")
+    _, loop, _ = ck.restore(learner.create(cfg.learner, (84, 84, 9), 6, jax.random.PRNGKey(0)))
+    ck.close()
+    assert loop["agent_step"] == 40 and loop["episode"] == 2 and not loop["mid_episode"]
+    monkeypatch.setattr(training, "make_envs", real)
+    training.train(cfg, resume=d, progress=False, quiet=True)
+    assert csv_env_steps(d / "train.csv") == [40, 80, 120]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# divergence
+# ----------------------------------------------------------------------------------------------------------
+POISON_FROM_UPDATE = 65  # updates 1..59 end by env step 120; the episode ending at env step 160 holds 60..79
+
+
+def _poisoned_train_step(state, buffer, acc, schedule_step, batch_size):
+    state, acc = training._train_step(state, buffer, acc, schedule_step, batch_size)
+    poison = jnp.where(state.step >= POISON_FROM_UPDATE, jnp.nan, 1.0)
+    return state, dict(acc, critic_loss=acc["critic_loss"] * poison)
+
+
+poisoned_train_step = jax.jit(_poisoned_train_step, donate_argnums=(0, 2), static_argnames="batch_size")
+
+
+def test_divergence_stops_with_report_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.setattr(training, "train_step", poisoned_train_step)
+    cfg = tiny(tmp_path, checkpoint_every=40)  # checkpoints at agent steps 20, 40, 60, ... until the NaN
+    d = tmp_path / "r"
+    with pytest.raises(training.DivergenceError) as info:
+        training.train(cfg, progress=False, quiet=True)
+    msg = str(info.value)
+    assert "critic_loss" in msg and "env step 160" in msg and "last good checkpoint: agent step 60" in msg, msg
+    assert str(d / "divergence.json") in msg
+    report = json.loads((d / "divergence.json").read_text())
+    assert report["env_step"] == 160 and report["agent_step"] == 80
+    assert report["non_finite"] == ["critic_loss"] and report["metrics"]["critic_loss"] == "nan"
+    assert np.isfinite(float(report["metrics"]["actor_loss"]))
+    assert report["last_checkpoint"] == 60
+    # nothing of the diverged stretch was saved: the latest checkpoint is the last good one, and it restores
+    assert complete_steps(d)[-1] == 60
+    latest, state, loop = restore_final(d, cfg)
+    assert latest == loop["agent_step"] == 60 and int(state.step) == 59 < POISON_FROM_UPDATE
+    assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(state.critic))
+    assert csv_env_steps(d / "train.csv")[-1] == 160  # the diverged episode is logged (for the post-mortem)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# bad input, refused clearly
+# ----------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("flags, message", [
+    (["--eval-episodes", "0"], "eval_episodes=0 must be >= 1"),
+    (["--checkpoint-every", "-5"], "checkpoint_every=-5 must be >= 0"),
+    (["--eval-every", "-1"], "eval_every=-1 must be >= 0"),
+    (["--env-steps", "0"], "env_steps=0 must be >= 1"),
+    (["--capacity", "0"], "capacity=0 must be >= 1"),
+    (["--seed-steps", "0"], "seed_steps must be >= 1"),
+    (["--action-repeat", "0"], "action_repeat=0 must be >= 1"),
+])
+def test_cli_refuses_out_of_range_values(tmp_path, capsys, flags, message):
+    assert run.main(["--task", "synthetic", "--log-dir", str(tmp_path), "--no-progress", *flags]) == 2
+    assert message in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # refused before anything is written
+
+
+def test_cli_refuses_non_integer_budget(capsys):
+    with pytest.raises(SystemExit) as info:
+        run.main(["--task", "synthetic", "--env-steps", "1e6"])
+    assert info.value.code == 2
+    assert "--env-steps: invalid int value: '1e6'" in capsys.readouterr().err
+
+
+def test_resume_refuses_a_run_of_another_version(tmp_path, capsys):
+    cfg = tiny(tmp_path, env_steps=40, checkpoint_every=40)  # seed phase only: no update is compiled
+    d = training.train(cfg, progress=False, quiet=True)
+    conf = json.loads((d / "config.json").read_text())
+    assert conf["ambs_jax_version"] == ambs_jax.__version__
+    (d / "config.json").write_text(json.dumps(dict(conf, ambs_jax_version="0.0.0")))
+    assert run.main(["--resume", str(d)]) == 2
+    err = capsys.readouterr().err
+    assert f"written by ambs_jax 0.0.0, this is {ambs_jax.__version__}" in err, err
+    with pytest.raises(training.ResumeError, match="0.0.0"):
+        training.train(cfg, resume=d, progress=False, quiet=True)
+    # same version, but a config field this version does not know (a newer run): named
+    conf["run"]["learner"]["from_the_future"] = 1
+    (d / "config.json").write_text(json.dumps(conf))
+    assert run.main(["--resume", str(d)]) == 2
+    assert "learner.from_the_future" in capsys.readouterr().err
+
+
+def test_full_disk_refuses_checkpoint_and_keeps_the_last(tmp_path, monkeypatch, capsys):
+    real = checkpoint_mod.shutil.disk_usage
+    calls = []
+
+    def disk_usage(path):  # the first checkpoint sees the real disk, later ones a full one
+        calls.append(path)
+        usage = real(path)
+        return usage if len(calls) == 1 else usage._replace(free=0)
+
+    monkeypatch.setattr(checkpoint_mod.shutil, "disk_usage", disk_usage)
+    # seed phase only (40 env steps an episode, checkpoints at agent steps 20 and 40): nothing compiled
+    argv = ["--task", "synthetic", "--env-steps", "80", "--seed-steps", "40", "--batch-size", "8",
+            "--checkpoint-every", "40", "--eval-every", "0", "--eval-episodes", "1", "--episode-agent-steps", "20",
+            "--log-dir", str(tmp_path), "--run-name", "r", "--no-progress", "--no-video"]
+    assert run.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "only 0.00 GiB free" in err and "--no-save-replay" in err, err
+    assert "the last complete checkpoint (step 20) is kept" in err, err
+    d = tmp_path / "r"
+    assert complete_steps(d) == [20]
+    assert [p.name for p in (d / "checkpoints").iterdir()] == ["20"]  # no partial checkpoint left behind
+    ck = Checkpointer(d / "checkpoints")
+    assert ck.latest_step() == 20
+    ck.close()
+
+
+def test_torn_checkpoint_is_ignored(tmp_path):
+    """What a kill during a save leaves (orbax's temporary directory) is never picked, and does not block saving."""
+    ck = Checkpointer(tmp_path / "ck")
+    state = {"w": jnp.arange(4.0)}
+    ck.save(1, state, {"agent_step": 1})
+    ck.close()
+    import shutil
+
+    shutil.copytree(tmp_path / "ck" / "1", tmp_path / "ck" / "2.orbax-checkpoint-tmp-1765000000000000")
+    (tmp_path / "ck" / "2.orbax-checkpoint-tmp-1765000000000000" / "commit_success.txt").unlink()
+    ck = Checkpointer(tmp_path / "ck")
+    assert ck.latest_step() == 1
+    ck.save(2, {"w": jnp.arange(4.0) + 1}, {"agent_step": 2})
+    restored, loop, _ = ck.restore(state)
+    ck.close()
+    assert loop["agent_step"] == 2
+    np.testing.assert_array_equal(restored["w"], np.arange(4.0) + 1)
+
+
+def test_background_source_without_frames_is_refused(tmp_path, capsys):
+    base = ["--task", "cheetah_run", "--background", "video", "--env-steps", "100", "--log-dir", str(tmp_path),
+            "--no-progress", "--no-video"]
+    assert run.main(base + ["--background-source", "/nonexistent/*.mp4",
+                            "--eval-background-source", "/nonexistent/*.mp4"]) == 2
+    err = capsys.readouterr().err
+    assert "matched no files" in err and "/nonexistent" in err, err
+    # a custom source with no held-out set named: says what to pass
+    assert run.main(base + ["--background-source", "/nonexistent/*.mp4"]) == 2
+    assert "eval_source is required" in capsys.readouterr().err
+    # a folder of frames that holds no frames
+    empty = tmp_path / "frames"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("no images here")
+    assert run.main(base + ["--background-source", str(empty), "--eval-background-source", str(empty),
+                            "--allow-background-overlap"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and str(empty) in err, err
+    assert [p.name for p in tmp_path.iterdir()] == ["frames"]  # refused runs leave no run directories
