@@ -1,6 +1,5 @@
 """A tiny end-to-end training run on CPU (synthetic pixel task), resume, and the CLI's errors."""
 import json
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -131,3 +130,35 @@ def test_plot_makes_png(finished_run, tmp_path):
     assert out.stat().st_size > 5000
     assert plot.main([str(d), "--metrics", "c,phi_d_norm", "--out", str(tmp_path / "m.png")]) == 0
     assert plot.main([str(tmp_path / "none"), "--out", str(tmp_path / "x.png")]) == 2
+
+
+def test_evaluate_cli_scores_a_checkpoint(finished_run, capsys):
+    from experiments import evaluate
+
+    _, d = finished_run
+    assert evaluate.main(["--checkpoint", str(d), "--episodes", "2", "--video"]) == 0
+    out = json.loads((d / "evaluate_none_120.json").read_text())
+    assert out["episodes"] == 2 and len(out["returns"]) == 2 and np.isfinite(out["mean"])
+    assert (d / "evaluate_none_120.gif").exists()
+    assert evaluate.main(["--checkpoint", str(d / "nope")]) == 2
+    assert "no config.json" in capsys.readouterr().err
+
+
+def test_background_runs_train_and_evaluate_on_disjoint_clips():
+    cfg = RunConfig(task="cheetah_run", background="video", eval_episodes=2)
+    env, evals = training.make_envs(cfg)
+    try:
+        train_keys = {c.key for c in env.background.clips}
+        for e in evals:
+            assert e.background.split == "eval"
+            assert train_keys.isdisjoint({c.key for c in e.background.clips})
+        assert evals[0].background.seed != evals[1].background.seed
+        obs = env.reset()
+        assert obs.shape == (84, 84, 9)
+        state = env.get_rng_state()
+        assert "background" in state  # playback position is part of the resumable state
+    finally:
+        for e in [env, *evals]:
+            e.close()
+    with pytest.raises(ValueError, match="synthetic"):
+        training.make_envs(RunConfig(task="synthetic", background="video"))
