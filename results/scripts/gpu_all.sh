@@ -3,7 +3,7 @@
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader; date -u
-timeout 230 python -m experiments.benchmark --batch-sizes 128,256,512 --fused 1,4 \
+timeout 200 python -m experiments.benchmark --batch-sizes 128,256,512 --fused 1,4 \
   --out "$OUT/benchmark.json" --plot "$OUT/benchmark.png" 2>&1 | grep -v -i warning | tail -12
 timeout 45 python -m experiments.show_backgrounds --machine "$(nvidia-smi --query-gpu=name --format=csv,noheader) host, NVIDIA EGL" \
   --cost-frames 200 --cost "$OUT/background_cost_gpu.json" 2>&1 | grep -v absl | tail -4
@@ -13,5 +13,5 @@ run() {  # task env_steps timeout files...
     --no-save-replay --log-dir /tmp/runs --run-name "$t" --no-progress 2>&1 | grep -v absl | tail -8
   for f in "$@"; do cp "/tmp/runs/$t/$f" "$OUT/${t}_$f" 2>/dev/null; done
 }
-run walker_walk 20000 100 timing.json train.csv
-run cheetah_run 60000 190 timing.json train.csv eval.csv
+run walker_walk 20000 90 timing.json train.csv
+run cheetah_run 40000 130 timing.json train.csv eval.csv
