@@ -70,7 +70,8 @@ def metric_names(state, obs_shape, action_dim, batch_size=2) -> list[str]:
 
 
 def zero_acc(names):
-    return {k: jnp.zeros((), jnp.float32) for k in names} | {"n_updates": jnp.zeros((), jnp.int32)}
+    acc = {k: jnp.zeros((), jnp.float32) for k in names} | {"n_updates": jnp.zeros((), jnp.int32)}
+    return jax.device_put(acc, jax.devices()[0])  # committed, like the update's outputs: one compilation
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -244,6 +245,9 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
         state = load_conv_trunk(state, cfg.init_encoder)
         say(f"[run] conv trunk initialised from {cfg.init_encoder}" + (" (frozen)" if cfg.learner.freeze_conv else ""))
     buffer = replay.init(capacity, frame_shape, action_dim, env.max_episode_agent_steps, verbose=not quiet)
+    # committed to the device, as the arrays a checkpoint restores are: jit keys its cache on committedness, so a
+    # fresh and a resumed run then share one compilation of each step (a mix compiled the update 3 times on resume)
+    state, buffer = jax.device_put((state, buffer), jax.devices()[0])  # aliases: no copy
     names = metric_names(state, obs_shape, action_dim)
     np_rng = np.random.default_rng(cfg.seed)
 

@@ -84,7 +84,9 @@ class Sampler(threading.Thread):
         self.sample()
 
 
-def summarise(samples, warmup: int, key: int = 2) -> dict:
+def summarise(samples, warmup: int, block: int, key: int = 2) -> dict:
+    """Post-warm-up statistics of column `key`: a least-squares slope over all samples, and the median of each
+    `block` env steps (checkpoints and evaluations make short transient bumps; a leak moves the medians)."""
     import numpy as np
 
     post = [s for s in samples if s[1] >= warmup and s[key] is not None]
@@ -93,10 +95,46 @@ def summarise(samples, warmup: int, key: int = 2) -> dict:
     x = np.array([s[1] for s in post], float)
     y = np.array([s[key] for s in post], float)
     slope, icpt = np.polyfit(x, y, 1) if np.ptp(x) > 0 else (0.0, float(y.mean()))
+    blocks = []
+    for lo in range(warmup, int(x.max()) + 1, block):
+        sel = (x >= lo) & (x < lo + block)
+        if sel.sum() >= 3:
+            blocks.append({"env_steps": [lo, lo + block], "samples": int(sel.sum()), "median_mb": float(np.median(y[sel])),
+                           "max_mb": float(y[sel].max())})
+    med = np.array([b["median_mb"] for b in blocks])
+    centres = np.array([b["env_steps"][0] + block / 2 for b in blocks])
+    med_slope = float(np.polyfit(centres, med, 1)[0] * 1e4) if len(blocks) >= 2 else None
     return {"post_warmup_samples": len(post), "start_mb": float(y[0]), "end_mb": float(y[-1]),
             "min_mb": float(y.min()), "max_mb": float(y.max()),
             "slope_mb_per_10k_env_steps": float(slope * 1e4), "fit_intercept_mb": float(icpt),
-            "env_step_range": [int(x[0]), int(x[-1])]}
+            "env_step_range": [int(x[0]), int(x[-1])],
+            "block_medians": blocks,
+            "block_median_slope_mb_per_10k_env_steps": med_slope,
+            "block_median_growth_mb": float(med[-1] - med[0]) if len(blocks) else None,
+            "block_median_range_mb": float(np.ptp(med)) if len(blocks) else None}
+
+
+def verdict(host: dict) -> str | None:
+    """flat: the per-block medians after warm-up move by less than max(20 MB, 2% of RSS), first to last and overall."""
+    if host.get("block_median_growth_mb") is None or len(host["block_medians"]) < 2:
+        return None
+    tol = max(20.0, 0.02 * host["block_medians"][-1]["median_mb"])
+    if abs(host["block_median_growth_mb"]) < tol and host["block_median_range_mb"] < tol:
+        return "flat"
+    return "growing" if host["block_median_growth_mb"] > 0 else "shrinking"
+
+
+def analyse(out: dict) -> dict:
+    """Fill the summary fields of a soak record from its samples (those taken while train() ran)."""
+    end = out.get("run_end_s")
+    samples = [s for s in out["samples"] if end is None or s[0] <= end]
+    warmup, block = out["warmup_env_steps"], out["block_env_steps"]
+    host = summarise(samples, warmup, block, key=2)
+    device = summarise(samples, warmup, block, key=3)
+    out["host_rss_after_warmup"] = host
+    out["device_after_warmup"] = device if "start_mb" in device else None
+    out["verdict"] = verdict(host)
+    return out
 
 
 def plot(out_png: Path, samples, warmup: int, summary: dict, title: str, marks: list[int]):
@@ -116,6 +154,9 @@ def plot(out_png: Path, samples, warmup: int, summary: dict, title: str, marks: 
         xs = np.array(summary["env_step_range"], float)
         ax.plot(xs, summary["fit_intercept_mb"] + summary["slope_mb_per_10k_env_steps"] * xs / 1e4, "k--", lw=1,
                 label=f"fit after warm-up: {summary['slope_mb_per_10k_env_steps']:+.2f} MB / 10K env steps")
+    for i, b in enumerate(summary.get("block_medians", [])):
+        ax.hlines(b["median_mb"], *b["env_steps"], colors="tab:red", lw=2,
+                  label="median per block" if i == 0 else None)
     ax.axvspan(0, warmup, color="0.9", label="warm-up")
     for m in marks:
         ax.axvline(m, color="0.7", lw=0.6, ls=":")
@@ -148,6 +189,29 @@ def machine() -> dict:
             "jax": jax.__version__, "backend": jax.default_backend(), "device": d.device_kind}
 
 
+def write(out: dict, out_path: Path) -> None:
+    for k in ("rss_span_after_warmup_mb", "fitted_drift_after_warmup_mb"):  # fields of an earlier version
+        out.pop(k, None)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(out, indent=1))
+    host, cfg = out["host_rss_after_warmup"], out["config"]
+    slope = host.get("slope_mb_per_10k_env_steps")
+    growth = host.get("block_median_growth_mb")
+    title = (f"memory soak: synthetic task, {cfg['env_steps']:,} env steps, batch {cfg['batch_size']}, "
+             f"{out['machine']['backend']} ({out['machine']['cpu']})\n"
+             + ("" if slope is None else f"after warm-up: fit {slope:+.1f} MB / 10K env steps, per-"
+                f"{out['block_env_steps'] // 1000}K medians moved {growth:+.1f} MB -> {out['verdict']}"))
+    marks = sorted({*range(cfg["eval_every"] or cfg["env_steps"], cfg["env_steps"] + 1, cfg["eval_every"] or cfg["env_steps"]),
+                    *range(cfg["checkpoint_every"] or cfg["env_steps"], cfg["env_steps"] + 1,
+                           cfg["checkpoint_every"] or cfg["env_steps"])})
+    end = out.get("run_end_s")
+    plot(out_path.with_suffix(".png"), [s for s in out["samples"] if end is None or s[0] <= end],
+         out["warmup_env_steps"], host, title, marks)
+    print(json.dumps({k: out[k] for k in ("wall_s", "device_after_warmup", "verdict")}
+                     | {"host_rss_after_warmup": {k: v for k, v in host.items() if k != "block_medians"}}, indent=1))
+    print(f"wrote {out_path} and {out_path.with_suffix('.png')}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.memory_soak", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -163,7 +227,15 @@ def main(argv=None) -> int:
     p.add_argument("--full-size", action="store_true", help="the real network widths (default: tiny widths)")
     p.add_argument("--log-dir", default=None, help="run directory root (default: a temporary directory)")
     p.add_argument("--out", default="results/memory_soak_cpu.json")
+    p.add_argument("--reanalyse", metavar="JSON", help="recompute the summary and plot of a saved soak, no run")
     args = p.parse_args(argv)
+    if args.reanalyse:
+        out = json.loads(Path(args.reanalyse).read_text())
+        if "run_end_s" not in out:  # records before run_end_s: the last sample was taken after train() returned
+            out["run_end_s"] = out["samples"][-2][0]
+        out.setdefault("block_env_steps", out["config"]["checkpoint_every"] or 10_000)
+        write(analyse(out), Path(args.reanalyse))
+        return 0
 
     from ambs_jax import training
     from ambs_jax.config import LearnerConfig, RunConfig
@@ -183,19 +255,10 @@ def main(argv=None) -> int:
     try:
         training.train(cfg, progress=False, quiet=False)
     finally:
+        run_end_s = round(time.time() - sampler.t0, 2)  # samples after this (teardown) are left out of the fit
         sampler.stop()
     wall = time.time() - t0
 
-    samples = sampler.samples
-    host = summarise(samples, args.warmup, key=2)
-    device = summarise(samples, args.warmup, key=3)
-    slope = host.get("slope_mb_per_10k_env_steps")
-    span = (host["max_mb"] - host["min_mb"]) if "max_mb" in host else None
-    # flat: the fitted drift over the whole post-warm-up span is under 2% of the RSS (and under 20 MB)
-    drift = None if slope is None else abs(slope) * (host["env_step_range"][1] - host["env_step_range"][0]) / 1e4
-    flat = drift is not None and drift < min(20.0, 0.02 * host["end_mb"])
-    marks = sorted({*range(args.eval_every, args.env_steps + 1, args.eval_every or args.env_steps),
-                    *range(args.checkpoint_every, args.env_steps + 1, args.checkpoint_every or args.env_steps)})
     from ambs_jax import replay
 
     out = {
@@ -208,26 +271,15 @@ def main(argv=None) -> int:
                    "learner": "full size" if args.full_size else "tiny widths (8 filters, 32 hidden)",
                    "replay_mb": replay.nbytes(cfg.env_steps // 2 + 1, (84, 84, 3), 6, cfg.episode_agent_steps) / 2**20},
         "wall_s": round(wall, 1),
+        "run_end_s": run_end_s,
         "warmup_env_steps": args.warmup,
+        "block_env_steps": args.checkpoint_every or 10_000,
         "sample_interval_s": args.interval,
         "samples_columns": ["wall_s", "env_step", "rss_mb", "device_mb"],
-        "samples": samples,
-        "host_rss_after_warmup": host,
-        "device_after_warmup": device if "start_mb" in device else None,
-        "rss_span_after_warmup_mb": span,
-        "fitted_drift_after_warmup_mb": drift,
-        "verdict": None if slope is None else ("flat" if flat else "growing"),
+        "samples": sampler.samples,
     }
-    out_path = Path(args.out)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    out_path.write_text(json.dumps(out, indent=1))
-    title = (f"memory soak: synthetic task, {cfg.env_steps:,} env steps, batch {cfg.batch_size}, "
-             f"{out['machine']['backend']} ({out['machine']['device']})\nslope after warm-up "
-             f"{slope if slope is None else f'{slope:+.2f}'} MB / 10K env steps -> {out['verdict']}")
-    plot(out_path.with_suffix(".png"), samples, args.warmup, host, title, marks)
-    print(json.dumps({k: out[k] for k in ("wall_s", "host_rss_after_warmup", "device_after_warmup",
-                                          "fitted_drift_after_warmup_mb", "verdict")}, indent=1))
-    print(f"wrote {out_path} and {out_path.with_suffix('.png')}")
+    analyse(out)
+    write(out, Path(args.out))
     return 0
 
 

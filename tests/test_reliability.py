@@ -5,7 +5,9 @@ config names the differing field (test_training.py); a GL backend that cannot st
 sources at the library level (test_backgrounds.py).
 
 Tiny runs on the synthetic pixel task: 20 agent steps (40 env steps) an episode, seed_steps 40 agent steps, so
-learning starts at agent step 40 = env step 80 with 40 catch-up updates, then one update per agent step.
+learning starts at agent step 40 = env step 80 with 40 catch-up updates, then one update per agent step. Every
+run has the same replay capacity (60), so the jitted update compiles once for the whole file (compiling it is most
+of a tiny run's time on a CPU); the killed / stopped child processes stop before their first update.
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ import signal
 import subprocess
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -38,7 +41,7 @@ LOSSES = ("critic_loss", "actor_loss", "representation_loss", "model_loss")
 def tiny(tmp_path, **kw) -> RunConfig:
     base = dict(task="synthetic", seed=0, env_steps=240, seed_steps=40, batch_size=8, eval_every=0,
                 eval_episodes=1, checkpoint_every=80, log_dir=str(tmp_path), run_name="r", episode_agent_steps=20,
-                video=False, learner=tiny_config())
+                capacity=60, video=False, learner=tiny_config())
     base.update(kw)
     return RunConfig(**base)
 
@@ -134,11 +137,12 @@ def driver():
 
 
 def test_sigkill_mid_run_then_resume_loses_nothing(tmp_path, driver):
-    cfg = tiny(tmp_path)
+    # seed_steps 60: checkpoint at env step 80 (agent step 40), a train.csv row at 120 that no checkpoint holds,
+    # then the child starts compiling its first update: the kill lands there, after logged-but-unsaved progress
+    cfg = tiny(tmp_path, seed_steps=60)
     d = tmp_path / "r"
     child = driver(tmp_path, cfg)
 
-    # kill once a checkpoint exists AND train.csv holds a row the checkpoint does not: the resume must drop it
     def ahead_of_checkpoint():
         steps, rows = complete_steps(d), csv_env_steps(d / "train.csv")
         return bool(steps and rows and rows[-1] > 2 * steps[-1])
@@ -148,7 +152,7 @@ def test_sigkill_mid_run_then_resume_loses_nothing(tmp_path, driver):
     assert child.proc.wait(timeout=60) == -signal.SIGKILL
     ckpt_env_step = 2 * complete_steps(d)[-1]
     rows_at_kill = csv_env_steps(d / "train.csv")
-    assert rows_at_kill[-1] > ckpt_env_step
+    assert rows_at_kill[-1] > ckpt_env_step, (rows_at_kill, ckpt_env_step)
 
     training.train(cfg, resume=d, progress=False, quiet=True)
     train = read_csv(d / "train.csv")
@@ -156,29 +160,29 @@ def test_sigkill_mid_run_then_resume_loses_nothing(tmp_path, driver):
     np.testing.assert_array_equal(train["env_step"], np.arange(40, 241, 40))
     np.testing.assert_array_equal(train["agent_step"], train["env_step"] / 2)
     # training went on after the kill point: updates every episode, finite losses
-    after = train["env_step"] > ckpt_env_step
+    after = train["env_step"] > rows_at_kill[-1]
     assert after.any() and np.all(train["n_updates"][after] > 0)
     for col in LOSSES:
         assert np.all(np.isfinite(train[col][after])), col
     # the step counters: final checkpoint at the final agent step, exactly one update per learning agent step
     latest, state, loop = restore_final(d, cfg)
     assert latest == loop["agent_step"] == 120
-    assert int(state.step) == 40 + (120 - 41)  # 40 catch-up at agent step 40, then one each for 41..119
+    assert int(state.step) == 60 + (120 - 61)  # 60 catch-up at agent step 60, then one each for 61..119
     assert sum(train["n_updates"]) == int(state.step)
 
 
 def test_sigterm_checkpoints_exits_cleanly_and_resumes(tmp_path, driver):
-    cfg = tiny(tmp_path, env_steps=200)
+    cfg = tiny(tmp_path, env_steps=200, checkpoint_every=40)
     d = tmp_path / "r"
     child = driver(tmp_path, cfg)
-    child.wait_for(lambda: complete_steps(d), "the first checkpoint")
+    child.wait_for(lambda: complete_steps(d), "the first checkpoint")  # agent step 20, in the seed phase
     child.proc.send_signal(signal.SIGTERM)
     rc = child.proc.wait(timeout=240)
     out = child.output()
     assert rc == 0, out
     assert "received SIGTERM" in out and f"resume with --resume {d}" in out, out
     stopped_at = complete_steps(d)[-1]
-    assert stopped_at >= 40
+    assert stopped_at > 20  # a checkpoint written by the stop, mid-episode
     rows_at_stop = csv_env_steps(d / "train.csv")
     assert rows_at_stop and rows_at_stop[-1] <= 2 * stopped_at
 
@@ -233,15 +237,19 @@ def test_signal_on_an_episodes_last_step_keeps_that_episode(tmp_path, monkeypatc
 # divergence
 # ----------------------------------------------------------------------------------------------------------
 POISON_FROM_UPDATE = 65  # updates 1..59 end by env step 120; the episode ending at env step 160 holds 60..79
+REAL_TRAIN_STEP = training.train_step
 
 
-def _poisoned_train_step(state, buffer, acc, schedule_step, batch_size):
-    state, acc = training._train_step(state, buffer, acc, schedule_step, batch_size)
-    poison = jnp.where(state.step >= POISON_FROM_UPDATE, jnp.nan, 1.0)
-    return state, dict(acc, critic_loss=acc["critic_loss"] * poison)
+@partial(jax.jit, donate_argnums=0)
+def _poison(acc, step):
+    """Pure and jitted: the critic loss sum becomes NaN from update POISON_FROM_UPDATE on."""
+    return dict(acc, critic_loss=acc["critic_loss"] * jnp.where(step >= POISON_FROM_UPDATE, jnp.nan, 1.0))
 
 
-poisoned_train_step = jax.jit(_poisoned_train_step, donate_argnums=(0, 2), static_argnames="batch_size")
+def poisoned_train_step(state, buffer, acc, schedule_step, batch_size):
+    # the real (already compiled) jitted update, then the jitted poison: no Python state, nothing recompiled
+    state, acc = REAL_TRAIN_STEP(state, buffer, acc, schedule_step, batch_size=batch_size)
+    return state, _poison(acc, state.step)
 
 
 def test_divergence_stops_with_report_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
@@ -331,6 +339,9 @@ def test_full_disk_refuses_checkpoint_and_keeps_the_last(tmp_path, monkeypatch, 
     assert complete_steps(d) == [20]
     assert [p.name for p in (d / "checkpoints").iterdir()] == ["20"]  # no partial checkpoint left behind
     ck = Checkpointer(d / "checkpoints")
+    assert ck.latest_step() == 20
+    with pytest.raises(CheckpointError, match=r"only 0\.00 GiB free .* \(step 20\) is kept"):  # the library's error
+        ck.save(40, {"w": jnp.zeros(3)}, {"agent_step": 40}, min_free_bytes=1 << 20)
     assert ck.latest_step() == 20
     ck.close()
 
