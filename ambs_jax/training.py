@@ -28,6 +28,7 @@ from ambs_jax.envs import make_env
 from ambs_jax.logging import CSVLog, TensorBoard, save_video
 
 SAMPLE_SALT = 0x5EED
+CATCHUP_POLL = 50  # catch-up updates between checks for a stop signal
 NEVER = 2**62  # "no further evaluation / checkpoint" (JSON-safe, unlike inf)
 
 
@@ -335,7 +336,16 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
                     action = np.asarray(explore(state, obs, k_act, step))
                     n = catchup if (step == learn_from and catchup > 0) else 1
                     sched = jnp.int32(step)
-                    for _ in range(n):
+                    if loop.get("catchup_remaining"):  # a catch-up interrupted by a signal: finish it first
+                        for _ in range(loop.pop("catchup_remaining")):
+                            state, acc = train_step(state, buffer, acc, jnp.int32(loop["catchup_step"]),
+                                                    batch_size=cfg.batch_size)
+                    for i in range(n):
+                        if n > 1 and i % CATCHUP_POLL == 0 and i:
+                            jax.block_until_ready(acc)  # stay responsive to SIGINT/SIGTERM in a long catch-up
+                            if stop.signal is not None:
+                                loop["catchup_remaining"], loop["catchup_step"] = n - i, step
+                                break
                         state, acc = train_step(state, buffer, acc, sched, batch_size=cfg.batch_size)
                 t1 = time.time()
                 obs, reward, done = env.step(action)

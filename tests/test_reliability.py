@@ -384,3 +384,48 @@ def test_background_source_without_frames_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: ") and str(empty) in err, err
     assert [p.name for p in tmp_path.iterdir()] == ["frames"]  # refused runs leave no run directories
+
+
+def test_signal_during_the_catch_up_is_honoured_and_resume_finishes_it(tmp_path, monkeypatch):
+    """A SIGTERM in the middle of the 1,000-style catch-up stops within CATCHUP_POLL updates; the resumed run
+    does the remaining catch-up updates, so the total update count is the uninterrupted one."""
+    import signal as _signal
+
+    from ambs_jax import training as T
+    from ambs_jax.checkpoint import Checkpointer
+    from ambs_jax.config import LearnerConfig, RunConfig
+
+    stops = []
+    orig_enter = T._Stop.__enter__
+
+    def enter(self):
+        stops.append(self)
+        return orig_enter(self)
+
+    calls = {"n": 0}
+    orig_step = T.train_step
+
+    def counting_step(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 60 and stops:
+            stops[-1].signal = _signal.SIGTERM
+        return orig_step(*a, **k)
+
+    monkeypatch.setattr(T._Stop, "__enter__", enter)
+    monkeypatch.setattr(T, "train_step", counting_step)
+    lc = LearnerConfig(num_filters=8, hidden_dim=32, model_hidden_dim=32, meta_hidden_dim=16)
+    cfg = RunConfig(task="synthetic", env_steps=120, seed_steps=20, catchup_updates=200, batch_size=8,
+                    eval_every=0, eval_episodes=1, checkpoint_every=0, log_dir=str(tmp_path), run_name="r",
+                    episode_agent_steps=20, video=False, learner=lc)
+    d = T.train(cfg, progress=False, quiet=True)
+    assert calls["n"] <= 60 + T.CATCHUP_POLL  # stopped well before the 200 catch-up updates
+    monkeypatch.setattr(T, "train_step", orig_step)
+    T.train(cfg, resume=d, progress=False, quiet=True)
+    ck = Checkpointer(d / "checkpoints")
+    from ambs_jax import learner as L
+    import jax
+
+    state, loop, _ = ck.restore(L.create(lc, (84, 84, 9), 6, jax.random.PRNGKey(0)))
+    ck.close()
+    # uninterrupted: 200 catch-up updates at agent step 20, then one per agent step 21..59
+    assert int(state.step) == 200 + (60 - 21)
