@@ -28,7 +28,7 @@ from ambs_jax.envs import make_env
 from ambs_jax.logging import CSVLog, TensorBoard, save_video
 
 SAMPLE_SALT = 0x5EED
-CATCHUP_POLL = 50  # catch-up updates between checks for a stop signal
+CATCHUP_POLL = 10  # catch-up updates between checks for a stop signal
 NEVER = 2**62  # "no further evaluation / checkpoint" (JSON-safe, unlike inf)
 
 
