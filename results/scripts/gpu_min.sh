@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One device call (machine starts are scarce): benchmark, background cost, then end-to-end runs.
+# One device call: benchmark, background cost on the GPU host, end-to-end frames/s of cheetah_run and walker_walk.
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader; date -u
