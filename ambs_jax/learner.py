@@ -317,7 +317,6 @@ update.__doc__ = """update(state, batch, schedule_step=None) -> (state, metrics)
 `state` is donated. `schedule_step` (optional int) is the counter the every-2nd actor/target schedule reads
 (default: state.step); the training loop passes the agent step, as the released code does (its 1,000
 catch-up updates at step 1,000 all update actor and targets)."""
-update_no_donate = jax.jit(_update)
 
 
 def update_many(state: TrainState, batches: Batch, schedule_steps=None):

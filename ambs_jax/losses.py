@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from ambs_jax import bisim
-from ambs_jax.networks import adaptive_weight
+from ambs_jax.networks import adaptive_weight, weighted_embedding
 
 sg = jax.lax.stop_gradient
 
@@ -64,8 +64,7 @@ def critic_input(h, eta, cfg):
     if not cfg.split_embedding:
         return h, jnp.float32(0.0)
     w_r, w_d = part_weights(eta, cfg)
-    rd = cfg.reward_dim
-    return jnp.concatenate([w_r * h[..., :rd], w_d * h[..., rd:]], axis=-1), w_d
+    return weighted_embedding(h, w_r, w_d, cfg.reward_dim), w_d
 
 
 def _flat(views):

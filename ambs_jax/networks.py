@@ -200,6 +200,6 @@ def adaptive_weight(eta):
     return jax.nn.softmax(eta)[1]
 
 
-def weighted_embedding(h, c, reward_dim: int):
-    """The critic's input [(1 - c) * phi_r, c * phi_d] from h = [phi_r, phi_d] (B, 100)."""
-    return jnp.concatenate([(1.0 - c) * h[..., :reward_dim], c * h[..., reward_dim:]], axis=-1)
+def weighted_embedding(h, w_r, w_d, reward_dim: int):
+    """The critic's input [w_r * phi_r, w_d * phi_d] from h = [phi_r, phi_d] (B, 100); AMBS: (1 - c, c)."""
+    return jnp.concatenate([w_r * h[..., :reward_dim], w_d * h[..., reward_dim:]], axis=-1)

@@ -445,12 +445,18 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
     return run_dir
 
 
+def split_checkpoint_path(source) -> tuple[Path, int | None]:
+    """A run directory -> (it, None: its latest checkpoint); <run>/checkpoints/<step> -> (run, step)."""
+    path = Path(source)
+    if path.parent.name == "checkpoints" and path.name.isdigit():
+        return path.parent.parent, int(path.name)
+    return path, None
+
+
 def load_conv_trunk(state, source) -> "learner.TrainState":
     """Copy the conv trunk of another run's checkpoint (run dir or <run>/checkpoints/<step>) into `state`'s
     online and target encoders (transfer, SPEC §6)."""
-    path, step = Path(source), None
-    if path.parent.name == "checkpoints" and path.name.isdigit():
-        step, path = int(path.name), path.parent.parent
+    path, step = split_checkpoint_path(source)
     src_cfg = load_run_config(path)
     template = learner.create(src_cfg.learner, state.obs_shape, state.action_dim, jax.random.PRNGKey(0))
     if jax.tree_util.tree_structure(template.encoder["trunk"]) != jax.tree_util.tree_structure(state.encoder["trunk"]):

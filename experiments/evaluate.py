@@ -13,7 +13,6 @@ import argparse
 import json
 import os
 import sys
-from pathlib import Path
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
@@ -37,10 +36,7 @@ def main(argv=None) -> int:
     from ambs_jax.envs.backgrounds import BackgroundSourceError, make_background
     from ambs_jax.logging import save_video
 
-    path = Path(args.checkpoint)
-    step = None
-    if path.parent.name == "checkpoints" and path.name.isdigit():
-        step, path = int(path.name), path.parent.parent
+    path, step = training.split_checkpoint_path(args.checkpoint)
     try:
         if args.episodes < 1:
             raise ValueError("--episodes must be >= 1")

@@ -125,7 +125,7 @@ def test_adaptive_weight_and_weighted_embedding():
     c = float(N.adaptive_weight(eta))
     assert c == pytest.approx(np.exp(-1.2) / (np.exp(0.3) + np.exp(-1.2)), rel=1e-6)
     h = jax.random.normal(KEY, (7, 100))
-    z = N.weighted_embedding(h, c, 50)
+    z = N.weighted_embedding(h, 1 - c, c, 50)
     chex.assert_shape(z, (7, 100))
     np.testing.assert_allclose(z[:, :50], (1 - c) * h[:, :50], rtol=1e-6)
     np.testing.assert_allclose(z[:, 50:], c * h[:, 50:], rtol=1e-6)

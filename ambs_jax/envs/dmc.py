@@ -29,6 +29,8 @@ from typing import Sequence
 
 import numpy as np
 
+from ambs_jax.envs.framestack import pushed, repeated
+
 __all__ = [
     "ACTION_REPEAT",
     "DEFAULT_ACTION_REPEAT",
@@ -372,11 +374,8 @@ class DMCEnv:
             self.background.reset()
             self._sync_background()
         frame = self.render(self.image_size)
-        stack = np.empty(self.observation_shape, dtype=np.uint8)
-        for i in range(self.frame_stack):
-            stack[..., 3 * i : 3 * i + 3] = frame
-        self._stack = stack
-        return stack
+        self._stack = repeated(frame, self.frame_stack)
+        return self._stack
 
     def _validate_action(self, action) -> np.ndarray:
         a = np.asarray(action, dtype=np.float64)
@@ -414,12 +413,8 @@ class DMCEnv:
             self.background.step()
             self._sync_background()
         frame = self.render(self.image_size)
-        # A fresh buffer per step: the returned obs is never mutated afterwards.
-        stack = np.empty(self.observation_shape, dtype=np.uint8)
-        stack[..., :-3] = self._stack[..., 3:]
-        stack[..., -3:] = frame
-        self._stack = stack
-        return stack, reward, done
+        self._stack = pushed(self._stack, frame)  # a fresh array: the returned obs is never mutated later
+        return self._stack, reward, done
 
     def get_rng_state(self) -> list:
         """JSON-ready state of the task's random generator (drives every reset) and of the background's

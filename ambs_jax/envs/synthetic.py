@@ -22,6 +22,8 @@ import math
 
 import numpy as np
 
+from ambs_jax.envs.framestack import pushed, repeated
+
 __all__ = ["SyntheticEnv", "SYNTHETIC_TASKS"]
 
 # name -> default episode length in agent steps
@@ -139,11 +141,8 @@ class SyntheticEnv:
         self._agent_steps = 0
         self._needs_reset = False
         frame = self._frame(self.image_size)
-        stack = np.empty(self.observation_shape, dtype=np.uint8)
-        for i in range(self.frame_stack):
-            stack[..., 3 * i : 3 * i + 3] = frame
-        self._stack = stack
-        return stack
+        self._stack = repeated(frame, self.frame_stack)
+        return self._stack
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool]:
         if self._needs_reset:
@@ -171,15 +170,8 @@ class SyntheticEnv:
         if done:
             self._needs_reset = True
         frame = self._frame(self.image_size)
-        return self._push(frame), reward, done
-
-    def _push(self, frame: np.ndarray) -> np.ndarray:
-        # A fresh buffer per step: the returned obs is never mutated afterwards.
-        stack = np.empty(self.observation_shape, dtype=np.uint8)
-        stack[..., :-3] = self._stack[..., 3:]
-        stack[..., -3:] = frame
-        self._stack = stack
-        return stack
+        self._stack = pushed(self._stack, frame)  # a fresh array: the returned obs is never mutated later
+        return self._stack, reward, done
 
     def get_rng_state(self) -> dict:
         """JSON-ready state of the generator that drives resets and noise, for exact resume."""
