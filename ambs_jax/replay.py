@@ -86,8 +86,10 @@ def init(
     check_memory: bool = True,
     memory_fraction: float = 0.8,
     verbose: bool = False,
+    n: int | None = None,
 ) -> ReplayBuffer:
-    """An empty buffer. frame_shape = (H, W, 3): ONE frame, not the stack.
+    """An empty buffer. frame_shape = (H, W, 3): ONE frame, not the stack. `n`: n independent buffers
+    stacked on a leading axis (one per seed; use them through `jax.vmap`, e.g. `add_n`).
 
     `min_episode_length` (agent steps) sizes the ring of reset frames: episodes shorter than it are not
     supported (dm-control episodes all have ceil(1000 / action_repeat) steps).
@@ -96,30 +98,34 @@ def init(
     """
     if capacity < frame_stack + 2:
         raise ValueError(f"replay capacity {capacity} is too small: it must be at least {frame_stack + 2}")
-    need = nbytes(capacity, frame_shape, action_dim, min_episode_length, frame_stack)
+    need = nbytes(capacity, frame_shape, action_dim, min_episode_length, frame_stack) * (n or 1)
     if verbose:
-        print(f"[replay] capacity {capacity:,} transitions -> {need / 2**30:.2f} GiB on {jax.devices()[0].platform}")
+        print(f"[replay] capacity {capacity:,} transitions" + (f" x {n} seeds" if n else "")
+              + f" -> {need / 2**30:.2f} GiB on {jax.devices()[0].platform}")
     if check_memory:
         free = available_bytes()
         if free is not None and need > memory_fraction * free:
             per = need / capacity
             fits = int(memory_fraction * free / per) // 1000 * 1000
             raise MemoryError(
-                f"the replay buffer needs {need / 2**30:.1f} GiB at capacity {capacity:,}, but only "
+                f"the replay buffer needs {need / 2**30:.1f} GiB at capacity {capacity:,}"
+                + (f" for {n} seeds" if n else "") + ", but only "
                 f"{free / 2**30:.1f} GiB is free on {jax.devices()[0]}; pass a capacity of at most {fits:,} "
                 f"(e.g. --capacity {fits})"
             )
     e = episode_slots(capacity, min_episode_length, frame_stack)
+    lead = () if n is None else (n,)
+    z = lambda shape, dtype: jnp.zeros(lead + tuple(shape), dtype)  # noqa: E731
     return ReplayBuffer(
-        frames=jnp.zeros((capacity,) + tuple(frame_shape), jnp.uint8),
-        first_frames=jnp.zeros((e,) + tuple(frame_shape), jnp.uint8),
-        action=jnp.zeros((capacity, action_dim), jnp.float32),
-        reward=jnp.zeros((capacity,), jnp.float32),
-        episode=jnp.zeros((capacity,), jnp.int32),
-        t=jnp.zeros((capacity,), jnp.int32),
-        count=jnp.zeros((), jnp.int32),
-        episodes=jnp.zeros((), jnp.int32),
-        cur_t=jnp.zeros((), jnp.int32),
+        frames=z((capacity,) + tuple(frame_shape), jnp.uint8),
+        first_frames=z((e,) + tuple(frame_shape), jnp.uint8),
+        action=z((capacity, action_dim), jnp.float32),
+        reward=z((capacity,), jnp.float32),
+        episode=z((capacity,), jnp.int32),
+        t=z((capacity,), jnp.int32),
+        count=z((), jnp.int32),
+        episodes=z((), jnp.int32),
+        cur_t=z((), jnp.int32),
         frame_stack=frame_stack,
     )
 
@@ -150,6 +156,9 @@ start_episode = jax.jit(_start_episode, donate_argnums=0)
 start_episode.__doc__ = "start_episode(buf, first_frame (H, W, 3)) -> buf: a new episode begins with this reset frame."
 add = jax.jit(_add, donate_argnums=0)
 add.__doc__ = "add(buf, action (A,), reward (), next_frame (H, W, 3)) -> buf: one transition of the current episode."
+# the same over a leading seed axis of a buffer made by init(..., n=N): one call for all seeds
+start_episode_n = jax.jit(jax.vmap(_start_episode), donate_argnums=0)
+add_n = jax.jit(jax.vmap(_add), donate_argnums=0)
 
 
 def sample_range(buf: ReplayBuffer):

@@ -9,11 +9,13 @@ the released code's order. Learner metrics are summed on the device and fetched 
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import signal
 import time
 from datetime import datetime
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -25,6 +27,7 @@ from ambs_jax import learner, replay
 from ambs_jax.checkpoint import Checkpointer
 from ambs_jax.config import RunConfig, config_diff, run_config_from_dict, to_dict
 from ambs_jax.envs import make_env
+from ambs_jax.envs.pool import Group, InProcessPool, ProcessPool
 from ambs_jax.logging import CSVLog, TensorBoard, save_video
 
 SAMPLE_SALT = 0x5EED
@@ -41,61 +44,101 @@ class ResumeError(ValueError):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# jitted pieces of the loop
+# jitted pieces of the loop. Everything on the device carries a leading SEED axis (one seed: length 1), and
+# each function is vmapped over it: N seeds cost one call, and seed k computes what a 1-seed run computes.
 # ----------------------------------------------------------------------------------------------------------
 def _train_step(state, buffer, acc, schedule_step, batch_size: int):
-    """One update on a fresh batch sampled from the device replay; its metrics added to the running sums."""
+    """One update of ONE seed on a fresh batch sampled from its device replay; metrics added to its sums."""
     batch = replay.sample(buffer, jax.random.fold_in(state.rng, SAMPLE_SALT), batch_size)
     state, m = learner._update(state, batch, schedule_step)
     acc = {k: acc[k] + m[k] for k in m} | {"n_updates": acc["n_updates"] + 1}
     return state, acc
 
 
+def _train_step_seeds(states, buffers, accs, schedule_step, batch_size: int):
+    return jax.vmap(lambda s, b, a: _train_step(s, b, a, schedule_step, batch_size))(states, buffers, accs)
+
+
 # One update per call, not a lax.scan over K: on the CPU backend XLA runs a scanned update ~15x slower than
 # separate calls (loop-carried copies of the whole state); the K catch-up updates are K calls.
-train_step = jax.jit(_train_step, donate_argnums=(0, 2), static_argnames="batch_size")
+train_step = jax.jit(_train_step_seeds, donate_argnums=(0, 2), static_argnames="batch_size")
+train_step.__doc__ = "train_step(states, buffers, accs, schedule_step, batch_size) -> (states, accs): all seeds."
 
 
 @jax.jit
-def explore(state, obs, key, step):
-    """A stochastic action for agent step `step` (key folded with the step: resumable, no host RNG)."""
-    return learner.act(state, obs, jax.random.fold_in(key, step))
+def explore(states, obs, keys, step):
+    """Stochastic actions (N, A) for agent step `step` (each seed's key folded with the step: resumable)."""
+    return jax.vmap(lambda s, o, k: learner.act(s, o, jax.random.fold_in(k, step)))(states, obs, keys)
 
 
-def metric_names(state, obs_shape, action_dim, batch_size=2) -> list[str]:
+@jax.jit
+def act_eval(states, obs):
+    """Deterministic actions (N, E, A) for obs (N, E, H, W, C): each seed's policy on its E eval envs."""
+    return jax.vmap(lambda s, o: learner.act(s, o, jax.random.PRNGKey(0), deterministic=True))(states, obs)
+
+
+def stack(trees):
+    """N pytrees of the same structure -> one with a leading axis of N."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def seed_slice(tree, k: int):
+    """Seed k of a stacked pytree (a copy)."""
+    return jax.tree_util.tree_map(lambda x: x[k], tree)
+
+
+def seed_abstract(tree):
+    """The shapes/dtypes/shardings of ONE seed of a stacked pytree (a restore template that allocates nothing)."""
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype, sharding=x.sharding), tree)
+
+
+@partial(jax.jit, donate_argnums=0)
+def put_seed(tree, k, sub):
+    """`tree` with seed k replaced by `sub` (in place: the stacked tree is donated)."""
+    return jax.tree_util.tree_map(lambda x, y: x.at[k].set(y), tree, sub)
+
+
+def metric_names(states, obs_shape, action_dim, batch_size=2) -> list[str]:
     b = learner.Batch(obs=jnp.zeros((batch_size,) + obs_shape, jnp.uint8),
                       action=jnp.zeros((batch_size, action_dim)), reward=jnp.zeros((batch_size,)),
                       next_obs=jnp.zeros((batch_size,) + obs_shape, jnp.uint8))
-    _, m = jax.eval_shape(learner._update, state, b)
+    _, m = jax.eval_shape(lambda s, b: learner._update(seed_slice(s, 0), b), states, b)
     return sorted(m)
 
 
-def zero_acc(names):
-    acc = {k: jnp.zeros((), jnp.float32) for k in names} | {"n_updates": jnp.zeros((), jnp.int32)}
+def zero_acc(names, n: int):
+    acc = {k: jnp.zeros((n,), jnp.float32) for k in names} | {"n_updates": jnp.zeros((n,), jnp.int32)}
     return jax.device_put(acc, jax.devices()[0])  # committed, like the update's outputs: one compilation
 
 
 # ----------------------------------------------------------------------------------------------------------
 # evaluation
 # ----------------------------------------------------------------------------------------------------------
-def evaluate(state, envs, record: bool):
-    """One deterministic episode in each env, stepped in lockstep with ONE batched act call per step."""
-    obs = np.stack([e.reset() for e in envs])
-    returns = np.zeros(len(envs))
-    done = np.zeros(len(envs), bool)
-    frames = [obs[0, ..., -3:].copy()] if record else None
+def evaluate(states, pool, record: bool):
+    """One deterministic episode in each eval env of each seed, stepped in lockstep with ONE batched act call
+    per step. Returns returns (N, E) and, if `record`, the frames of each seed's first eval env."""
+    obs = pool.eval_reset()
+    n, e = obs.shape[:2]
+    returns = np.zeros((n, e))
+    done = np.zeros((n, e), bool)
+    frames = [[obs[k, 0, ..., -3:].copy()] for k in range(n)] if record else None
     while not done.all():
-        actions = np.asarray(learner.act(state, obs, jax.random.PRNGKey(0), deterministic=True))
-        for i, e in enumerate(envs):
-            if done[i]:
-                continue
-            o, r, d = e.step(actions[i])
-            obs[i] = o
-            returns[i] += r
-            done[i] = d
-        if record and not done[0]:
-            frames.append(obs[0, ..., -3:].copy())
+        actions = np.asarray(act_eval(states, obs))
+        r, d = pool.eval_step(obs, actions, ~done)
+        returns += np.where(done, 0.0, r)
+        done |= d
+        if record:
+            for k in range(n):
+                if not done[k, 0]:
+                    frames[k].append(obs[k, 0, ..., -3:].copy())
     return returns, frames
+
+
+def evaluate_envs(state, envs, record: bool):
+    """`evaluate` for one TrainState (no seed axis) on a list of envs -> (returns (E,), frames or None)."""
+    pool = InProcessPool([Group(None, envs)])
+    returns, frames = evaluate(stack([state]), pool, record)
+    return returns[0], (frames[0] if frames else None)
 
 
 def make_envs(cfg: RunConfig):
@@ -122,20 +165,75 @@ def make_envs(cfg: RunConfig):
     return env, evals
 
 
+def make_pool(cfgs, workers: bool | None = None):
+    """The seeds' environments: one worker process per seed (default for several dm-control seeds: their
+    rendering runs in parallel) or all in this process."""
+    if workers is None:
+        workers = len(cfgs) > 1 and not cfgs[0].task.startswith("synthetic")
+    if workers:
+        return ProcessPool(cfgs)
+    groups = []
+    try:
+        for c in cfgs:
+            groups.append(Group(*make_envs(c)))
+    except BaseException:
+        for g in groups:
+            g.close()
+        raise
+    return InProcessPool(groups)
+
+
 # ----------------------------------------------------------------------------------------------------------
-# run directory
+# run directories
 # ----------------------------------------------------------------------------------------------------------
-def make_run_dir(cfg: RunConfig) -> Path:
+def _default_name(cfg: RunConfig, seeds: str) -> str:
     bg = "" if cfg.background == "none" else f"_{cfg.background}"
     abl = "".join(f"-{a}" for a in cfg.learner.ablations)
-    name = cfg.run_name or (f"{cfg.task}/{cfg.learner.agent}{abl}_{cfg.learner.loss_form}{bg}_seed{cfg.seed}_"
-                            f"{datetime.now():%Y%m%d-%H%M%S}")
-    d = Path(cfg.log_dir) / name
-    if (d / "config.json").exists():
-        raise FileExistsError(f"run directory {d} already holds a run: pass --resume {d} to continue it, "
-                              f"or another --run-name")
-    d.mkdir(parents=True, exist_ok=True)
-    return d
+    return f"{cfg.task}/{cfg.learner.agent}{abl}_{cfg.learner.loss_form}{bg}_{seeds}_{datetime.now():%Y%m%d-%H%M%S}"
+
+
+def seed_configs(cfg: RunConfig, seeds) -> list[RunConfig]:
+    """One config per seed. Several seeds share a group directory, one `seed<k>` run directory each."""
+    seeds = list(seeds)
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds {seeds} repeat a seed")
+    if len(seeds) == 1:
+        return [dataclasses.replace(cfg, seed=seeds[0])]
+    group = cfg.run_name or _default_name(cfg, f"{len(seeds)}seeds")
+    return [dataclasses.replace(cfg, seed=s, run_name=f"{group}/seed{s}") for s in seeds]
+
+
+def run_dir_of(cfg: RunConfig) -> Path:
+    return Path(cfg.log_dir) / (cfg.run_name or _default_name(cfg, f"seed{cfg.seed}"))
+
+
+def make_run_dirs(cfgs) -> list[Path]:
+    dirs = [run_dir_of(c) for c in cfgs]
+    for d in dirs:  # refuse before creating any
+        if (d / "config.json").exists():
+            raise FileExistsError(f"run directory {d} already holds a run: pass --resume {d} to continue it, "
+                                  f"or another --run-name")
+    for d in dirs:
+        d.mkdir(parents=True, exist_ok=True)
+    return dirs
+
+
+def make_run_dir(cfg: RunConfig) -> Path:
+    return make_run_dirs([cfg])[0]
+
+
+def expand_resume_dirs(resume) -> list[Path]:
+    """--resume arguments -> run directories: a run directory stays itself; a multi-seed group directory (one
+    holding seed<k>/config.json) becomes its seeds' directories, in seed order."""
+    out = []
+    for r in [resume] if isinstance(resume, (str, Path)) else list(resume):
+        r = Path(r)
+        seeds = sorted(r.glob("seed*/config.json"), key=lambda p: int("".join(ch for ch in p.parent.name if ch.isdigit()) or 0))
+        if not (r / "config.json").exists() and seeds:
+            out += [p.parent for p in seeds]
+        else:
+            out.append(r)
+    return out
 
 
 def _remove_empty_dirs(d: Path, stop_at: Path) -> None:
@@ -178,6 +276,21 @@ def check_resume_config(saved: RunConfig, requested: RunConfig, allowed=("env_st
                           f"Drop those flags to resume with the run's own configuration.")
 
 
+def _resume_configs(cfg: RunConfig, dirs: list[Path]) -> list[RunConfig]:
+    """The seeds' configs of a resumed run: `cfg` with each directory's own seed (several directories) must
+    equal what that directory was made with."""
+    cfgs = []
+    for d in dirs:
+        saved = load_run_config(d)
+        want = cfg if len(dirs) == 1 else dataclasses.replace(cfg, seed=saved.seed, run_name=saved.run_name)
+        try:
+            check_resume_config(saved, want)
+        except ResumeError as e:
+            raise ResumeError(f"{d}: {e}") from None
+        cfgs.append(want)
+    return cfgs
+
+
 # ----------------------------------------------------------------------------------------------------------
 # the loop
 # ----------------------------------------------------------------------------------------------------------
@@ -207,108 +320,158 @@ class _Stop:
             signal.signal(s, h)
 
 
-def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = True, quiet: bool = False,
-          stop_after: int | None = None) -> Path:
-    """Train one agent; returns the run directory. `resume`: a run directory to continue (cfg must match it,
-    except env_steps, which may be raised to extend the run; the replay keeps its capacity).
-    `stop_after`: checkpoint and return once this many env steps are done (a session-sized chunk of a long
-    run, or a simulated interruption); `--resume` continues exactly."""
+PER_SEED_LOOP_KEYS = ("env_rng", "eval_rng", "np_rng", "last_eval_return")
+
+
+def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = False, stop_after: int | None = None,
+          seeds=None, env_workers: bool | None = None):
+    """Train one agent per seed in one process; returns the run directory (one seed) or the list of them.
+
+    `seeds`: e.g. [0, 1, 2, 3, 4] (default [cfg.seed]): the TrainStates and replay buffers are stacked on a
+    leading axis and every update is ONE vmapped call; each seed has its own envs (worker processes when
+    `env_workers`, default: several dm-control seeds), run directory, CSVs, TensorBoard, checkpoints and
+    videos, exactly as a one-seed run writes them. A seed whose metrics turn non-finite gets its
+    divergence.json and is dropped from logging and checkpoints; the others go on (DivergenceError once none is
+    left). `resume`: a run directory, a multi-seed group directory, or a list of run directories (cfg must
+    match them, except env_steps, which may be raised; the replay keeps its capacity). `stop_after`:
+    checkpoint and return once this many env steps are done; `--resume` continues exactly."""
     cfg.validate()
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     replay_capacity = None
     if resume is not None:
-        run_dir = Path(resume)
-        check_resume_config(load_run_config(run_dir), cfg)
-        replay_capacity = json.loads((run_dir / "config.json").read_text()).get("replay_capacity")
+        dirs = expand_resume_dirs(resume)
+        cfgs = _resume_configs(cfg, dirs)
+        if seeds is not None and list(seeds) != [c.seed for c in cfgs]:
+            raise ResumeError(f"--seeds {list(seeds)} differs from the resumed runs' seeds {[c.seed for c in cfgs]}")
+        caps = {json.loads((d / "config.json").read_text()).get("replay_capacity") for d in dirs}
+        if len(caps) > 1:
+            raise ResumeError(f"the resumed runs have different replay capacities {sorted(caps)}")
+        replay_capacity = caps.pop()
     else:
-        run_dir = make_run_dir(cfg)
+        cfgs = seed_configs(cfg, [cfg.seed] if seeds is None else seeds)
+        dirs = make_run_dirs(cfgs)
+    n = len(cfgs)
 
     try:
-        env, eval_envs = make_envs(cfg)
+        pool = make_pool(cfgs, env_workers)
     except BaseException:
         if resume is None:  # a refused input (say a background source without frames) leaves no empty run dir
-            _remove_empty_dirs(run_dir, stop_at=Path(cfg.log_dir))
+            for d in dirs:
+                _remove_empty_dirs(d, stop_at=Path(cfg.log_dir))
         raise
-    ar = env.action_repeat
-    obs_shape, frame_shape, action_dim = env.observation_shape, env.observation_shape[:2] + (3,), env.action_dim
+    ar, obs_shape, action_dim, max_episode = pool.spaces()
+    frame_shape = obs_shape[:2] + (3,)
     total_agent_steps = math.ceil(cfg.env_steps / ar)
     # the buffer never holds more than the run's transitions; a resumed (possibly extended) run keeps its size
     capacity = replay_capacity or min(cfg.capacity, total_agent_steps + 1)
-    (run_dir / "config.json").write_text(json.dumps(
-        {"ambs_jax_version": ambs_jax.__version__, "replay_capacity": capacity, "run": to_dict(cfg)}, indent=2))
-    say(f"[run] {cfg.task}: action repeat {ar}, {cfg.env_steps:,} env steps = {total_agent_steps:,} agent steps, "
-        f"device {jax.devices()[0].device_kind} ({jax.default_backend()}), run dir {run_dir}")
+    for d, c in zip(dirs, cfgs):
+        (d / "config.json").write_text(json.dumps(
+            {"ambs_jax_version": ambs_jax.__version__, "replay_capacity": capacity, "run": to_dict(c)}, indent=2))
+    where = dirs[0] if n == 1 else dirs[0].parent
+    say(f"[run] {cfg.task}: action repeat {ar}, {cfg.env_steps:,} env steps = {total_agent_steps:,} agent steps"
+        + (f", {n} seeds {[c.seed for c in cfgs]}" if n > 1 else "")
+        + f", device {jax.devices()[0].device_kind} ({jax.default_backend()}), run dir {where}")
 
-    key = jax.random.PRNGKey(cfg.seed)
-    k_learner, k_act = jax.random.split(key)
-    state = learner.create(cfg.learner, obs_shape, action_dim, k_learner)
+    states, act_keys = [], []
+    for c in cfgs:
+        k_learner, k_act = jax.random.split(jax.random.PRNGKey(c.seed))
+        s = learner.create(c.learner, obs_shape, action_dim, k_learner)
+        if c.init_encoder and resume is None:
+            s = load_conv_trunk(s, c.init_encoder)
+        states.append(s)
+        act_keys.append(k_act)
     if cfg.init_encoder and resume is None:
-        state = load_conv_trunk(state, cfg.init_encoder)
         say(f"[run] conv trunk initialised from {cfg.init_encoder}" + (" (frozen)" if cfg.learner.freeze_conv else ""))
-    buffer = replay.init(capacity, frame_shape, action_dim, env.max_episode_agent_steps, verbose=not quiet)
+    state, k_act = stack(states), jnp.stack(act_keys)
+    del states
+    buffer = replay.init(capacity, frame_shape, action_dim, max_episode, verbose=not quiet, n=n)
     # committed to the device, as the arrays a checkpoint restores are: jit keys its cache on committedness, so a
     # fresh and a resumed run then share one compilation of each step (a mix compiled the update 3 times on resume)
-    state, buffer = jax.device_put((state, buffer), jax.devices()[0])  # aliases: no copy
+    state, buffer, k_act = jax.device_put((state, buffer, k_act), jax.devices()[0])  # aliases: no copy
     names = metric_names(state, obs_shape, action_dim)
-    np_rng = np.random.default_rng(cfg.seed)
+    np_rngs = [np.random.default_rng(c.seed) for c in cfgs]
+    last_eval: list = [None] * n
+    alive = np.ones(n, bool)
 
     loop = {"agent_step": 0, "episode": 0, "next_eval": cfg.eval_every if cfg.eval_every else NEVER,
             "next_checkpoint": cfg.checkpoint_every if cfg.checkpoint_every else NEVER,
-            "last_eval_return": None, "mid_episode": False, "wall_time": 0.0}
-    ckpt = Checkpointer(run_dir / "checkpoints")
-    if resume is not None and ckpt.latest_step() is not None:
-        state, loop, restored = ckpt.restore(state, buffer if cfg.save_replay else None)
-        if restored is not None:
-            buffer = restored
-        else:
+            "mid_episode": False, "wall_time": 0.0}
+    ckpts = [Checkpointer(d / "checkpoints") for d in dirs]
+    latest = [ck.latest_step() for ck in ckpts]
+    if resume is not None and any(s is not None for s in latest):
+        if len(set(latest)) > 1:
+            raise ResumeError("the seeds' latest checkpoints are at different agent steps ("
+                              + ", ".join(f"{d}: {s}" for d, s in zip(dirs, latest)) + "): resume them one by one")
+        restored_all = True
+        for k, ck in enumerate(ckpts):
+            s_k, loop_k, r_k = ck.restore(seed_abstract(state), seed_abstract(buffer) if cfg.save_replay else None)
+            state = put_seed(state, k, s_k)
+            if r_k is not None:
+                buffer = put_seed(buffer, k, r_k)
+            restored_all &= r_k is not None
+            pool.set_rng_state(k, (loop_k["env_rng"], loop_k["eval_rng"]))
+            np_rngs[k].bit_generator.state = loop_k["np_rng"]
+            last_eval[k] = loop_k.get("last_eval_return")
+            if k == 0:
+                loop = {key: v for key, v in loop_k.items() if key not in PER_SEED_LOOP_KEYS}
+            del s_k, r_k
+        if not restored_all:
             say("[run] checkpoint holds no replay: refilling it with seed_steps random actions before learning")
             loop["refill_until"] = loop["agent_step"] + cfg.seed_steps
-        env.set_rng_state(loop["env_rng"])
-        for e, s in zip(eval_envs, loop["eval_rng"]):
-            e.set_rng_state(s)
-        np_rng.bit_generator.state = loop["np_rng"]
-        say(f"[run] resumed from {run_dir} at agent step {loop['agent_step']:,} "
+        say(f"[run] resumed from {where} at agent step {loop['agent_step']:,} "
             f"(env step {loop['agent_step'] * ar:,})" + (" (mid-episode: starting a new episode)"
                                                         if loop.get("mid_episode") else ""))
     elif resume is not None:
-        say(f"[run] {run_dir} has no complete checkpoint yet: starting from scratch")
+        say(f"[run] {where} has no complete checkpoint yet: starting from scratch")
     resumed_env_step = loop["agent_step"] * ar if resume is not None else None
 
     fields_train = ["env_step", "agent_step", "episode", "episode_return", "fps", "env_ms", "learner_ms",
                     "n_updates", "wall_time"] + names
-    train_csv = CSVLog(run_dir / "train.csv", fields_train, truncate_after=resumed_env_step)
-    eval_csv = CSVLog(run_dir / "eval.csv", ["env_step", "agent_step", "episode", "eval_return_mean",
-                                             "eval_return_std", "eval_returns", "wall_time"],
-                      truncate_after=resumed_env_step)
-    tb = TensorBoard(run_dir / "tb")
+    train_csvs = [CSVLog(d / "train.csv", fields_train, truncate_after=resumed_env_step) for d in dirs]
+    eval_csvs = [CSVLog(d / "eval.csv", ["env_step", "agent_step", "episode", "eval_return_mean",
+                                         "eval_return_std", "eval_returns", "wall_time"],
+                        truncate_after=resumed_env_step) for d in dirs]
+    tbs = [TensorBoard(d / "tb") for d in dirs]
+    need = replay.nbytes(capacity, frame_shape, action_dim, max_episode) if cfg.save_replay else 0
 
     def checkpoint(mid_episode=False):
-        loop_state = dict(loop, env_rng=env.get_rng_state(), eval_rng=[e.get_rng_state() for e in eval_envs],
-                          np_rng=np_rng.bit_generator.state, mid_episode=mid_episode)
-        need = replay.nbytes(capacity, frame_shape, action_dim, env.max_episode_agent_steps) if cfg.save_replay else 0
-        ckpt.save(loop["agent_step"], state, loop_state, buffer if cfg.save_replay else None,
-                  min_free_bytes=int(1.1 * need) + (64 << 20))
+        rngs = pool.get_rng_states()
+        for k in np.flatnonzero(alive):
+            loop_k = dict(loop, env_rng=rngs[k][0], eval_rng=rngs[k][1], np_rng=np_rngs[k].bit_generator.state,
+                          last_eval_return=last_eval[k], mid_episode=mid_episode)
+            ckpts[k].save(loop["agent_step"], seed_slice(state, k), loop_k,
+                          seed_slice(buffer, k) if cfg.save_replay else None, min_free_bytes=int(1.1 * need) + (64 << 20))
 
     def run_eval():
         t = time.time()
-        returns, frames = evaluate(state, eval_envs, record=cfg.video)
+        returns, frames = evaluate(state, pool, record=cfg.video)
         env_step = loop["agent_step"] * ar
-        loop["last_eval_return"] = float(returns.mean())
-        row = {"env_step": env_step, "agent_step": loop["agent_step"], "episode": loop["episode"],
-               "eval_return_mean": returns.mean(), "eval_return_std": returns.std(),
-               "eval_returns": " ".join(f"{r:.1f}" for r in returns), "wall_time": loop["wall_time"]}
-        eval_csv.write(row)
-        tb.scalars("eval", {"return": returns.mean()}, env_step)
-        if frames:
-            save_video(run_dir / "videos" / f"eval_{env_step:08d}.gif", frames)
-        say(f"[eval] env step {env_step:,}: return {returns.mean():.1f} ± {returns.std():.1f} "
-            f"({time.time() - t:.1f} s)")
+        for k in np.flatnonzero(alive):
+            r = returns[k]
+            last_eval[k] = float(r.mean())
+            eval_csvs[k].write({"env_step": env_step, "agent_step": loop["agent_step"], "episode": loop["episode"],
+                                "eval_return_mean": r.mean(), "eval_return_std": r.std(),
+                                "eval_returns": " ".join(f"{x:.1f}" for x in r), "wall_time": loop["wall_time"]})
+            tbs[k].scalars("eval", {"return": r.mean()}, env_step)
+            if frames:
+                save_video(dirs[k] / "videos" / f"eval_{env_step:08d}.gif", frames[k])
+        if n == 1:
+            say(f"[eval] env step {env_step:,}: return {returns[0].mean():.1f} ± {returns[0].std():.1f} "
+                f"({time.time() - t:.1f} s)")
+        else:
+            per = returns[alive].mean(1)
+            say(f"[eval] env step {env_step:,}: return {per.mean():.1f} ± {per.std():.1f} over {len(per)} seeds "
+                f"({' '.join(f'{x:.0f}' for x in per)}) ({time.time() - t:.1f} s)")
 
-    acc = zero_acc(names)
+    def mean_last_eval():
+        xs = [x for x, a in zip(last_eval, alive) if a and x is not None]
+        return float(np.mean(xs)) if xs else None
+
+    acc = zero_acc(names, n)
     totals = {"env_s": 0.0, "learner_wait_s": 0.0, "eval_s": 0.0, "checkpoint_s": 0.0, "agent_steps": 0,
               "steady_fps": [], "steady_env_ms": [], "steady_learner_ms": []}
     t_env = t_learn = 0.0
-    ep_return, ep_steps = 0.0, 0
+    ep_return, ep_steps = np.zeros(n), 0
     t_start_episode = time.time()
     wall0 = time.time() - loop["wall_time"]
     session_start = time.time()
@@ -317,10 +480,10 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
         from tqdm import tqdm
 
         bar = tqdm(total=total_agent_steps * ar, initial=loop["agent_step"] * ar, unit="frame", dynamic_ncols=True,
-                   desc=cfg.task, mininterval=1.0)
+                   desc=cfg.task + (f" x{n} seeds" if n > 1 else ""), mininterval=1.0)
 
-    obs = env.reset()
-    buffer = replay.start_episode(buffer, obs[..., -3:])
+    obs = pool.reset()
+    buffer = replay.start_episode_n(buffer, obs[..., -3:])
     catchup = cfg.seed_steps if cfg.catchup_updates is None else cfg.catchup_updates
     learn_from = max(cfg.seed_steps, loop.get("refill_until", 0))
     try:
@@ -331,26 +494,28 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
                 step = loop["agent_step"]
                 t0 = time.time()
                 if step < learn_from:
-                    action = np_rng.uniform(-1.0, 1.0, action_dim).astype(np.float32)
+                    action = np.stack([r.uniform(-1.0, 1.0, action_dim).astype(np.float32) for r in np_rngs])
                 else:
                     action = np.asarray(explore(state, obs, k_act, step))
-                    n = catchup if (step == learn_from and catchup > 0) else 1
+                    n_up = catchup if (step == learn_from and catchup > 0) else 1
                     sched = jnp.int32(step)
                     if loop.get("catchup_remaining"):  # a catch-up interrupted by a signal: finish it first
                         for _ in range(loop.pop("catchup_remaining")):
                             state, acc = train_step(state, buffer, acc, jnp.int32(loop["catchup_step"]),
                                                     batch_size=cfg.batch_size)
-                    for i in range(n):
-                        if n > 1 and i % CATCHUP_POLL == 0 and i:
+                    for i in range(n_up):
+                        if n_up > 1 and i % CATCHUP_POLL == 0 and i:
                             jax.block_until_ready(acc)  # stay responsive to SIGINT/SIGTERM in a long catch-up
                             if stop.signal is not None:
-                                loop["catchup_remaining"], loop["catchup_step"] = n - i, step
+                                loop["catchup_remaining"], loop["catchup_step"] = n_up - i, step
                                 break
                         state, acc = train_step(state, buffer, acc, sched, batch_size=cfg.batch_size)
+                if not alive.all():  # a diverged seed's NaN actions would upset its simulator
+                    action = np.where(alive[:, None], action, 0.0).astype(np.float32)
                 t1 = time.time()
-                obs, reward, done = env.step(action)
+                obs, reward, done = pool.step(action)
                 t2 = time.time()
-                buffer = replay.add(buffer, action, reward, obs[..., -3:])
+                buffer = replay.add_n(buffer, action, reward.astype(np.float32), obs[..., -3:])
                 t_learn += t1 - t0
                 t_env += t2 - t1
                 totals["agent_steps"] += 1
@@ -359,52 +524,63 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
                 loop["agent_step"] = step + 1
                 if bar is not None:
                     bar.update(ar)
-                if stop.signal is not None and not done:  # at an episode's end: log the episode first (below)
+                if done.any() and not done.all():
+                    raise RuntimeError("the seeds' episodes ended at different steps: several seeds in one process "
+                                       "need fixed-length episodes (every dm-control task has them)")
+                if stop.signal is not None and not done.all():  # at an episode's end: log the episode first
                     loop["wall_time"] = time.time() - wall0
                     checkpoint(mid_episode=True)
                     say(f"[run] checkpoint written at agent step {loop['agent_step']:,}; resume with "
-                        f"--resume {run_dir}")
-                    return run_dir
-                if not done:
+                        f"--resume {where}")
+                    return dirs[0] if n == 1 else dirs
+                if not done.all():
                     continue
                 # ------------------------------ episode end ------------------------------------------
                 env_step = loop["agent_step"] * ar
                 loop["wall_time"] = time.time() - wall0
                 m = jax.device_get(acc)
-                n_up = int(m.pop("n_updates"))
-                means = {k: float(v) / n_up for k, v in m.items()} if n_up else {}
-                bad = {k: v for k, v in means.items() if not np.isfinite(v)}
+                n_done = int(m.pop("n_updates")[0])
                 dt = time.time() - t_start_episode
-                row = {"env_step": env_step, "agent_step": loop["agent_step"], "episode": loop["episode"],
-                       "episode_return": ep_return, "fps": ep_steps * ar / max(dt, 1e-9),
-                       "env_ms": 1e3 * t_env / ep_steps, "learner_ms": 1e3 * t_learn / ep_steps,
-                       "n_updates": n_up, "wall_time": loop["wall_time"], **means}
-                train_csv.write(row)
+                shared = {"env_step": env_step, "agent_step": loop["agent_step"], "episode": loop["episode"],
+                          "fps": ep_steps * ar / max(dt, 1e-9), "env_ms": 1e3 * t_env / ep_steps,
+                          "learner_ms": 1e3 * t_learn / ep_steps, "n_updates": n_done, "wall_time": loop["wall_time"]}
+                diverged = []
+                for k in np.flatnonzero(alive):
+                    means = {name: float(v[k]) / n_done for name, v in m.items()} if n_done else {}
+                    row = dict(shared, episode_return=ep_return[k], **means)
+                    train_csvs[k].write(row)
+                    tbs[k].scalars("train", {c: row[c] for c in ("episode_return", "fps", "env_ms", "learner_ms")}
+                                   | means, env_step)
+                    bad = sorted(name for name, v in means.items() if not np.isfinite(v))
+                    if bad:
+                        report = {"env_step": env_step, "agent_step": loop["agent_step"], "seed": cfgs[k].seed,
+                                  "non_finite": bad, "metrics": {c: str(v) for c, v in means.items()},
+                                  "last_checkpoint": ckpts[k].latest_step()}
+                        (dirs[k] / "divergence.json").write_text(json.dumps(report, indent=2))
+                        diverged.append(k)
                 totals["env_s"] += t_env
                 totals["learner_wait_s"] += t_learn
-                if n_up == ep_steps:  # a steady-state episode: one update per agent step, no catch-up
-                    totals["steady_fps"].append(row["fps"])
-                    totals["steady_env_ms"].append(row["env_ms"])
-                    totals["steady_learner_ms"].append(row["learner_ms"])
-                tb.scalars("train", {k: row[k] for k in ("episode_return", "fps", "env_ms", "learner_ms")} | means,
-                           env_step)
-                if bad:
-                    report = {"env_step": env_step, "agent_step": loop["agent_step"], "non_finite": list(bad),
-                              "metrics": {k: str(v) for k, v in means.items()},
-                              "last_checkpoint": ckpt.latest_step()}
-                    (run_dir / "divergence.json").write_text(json.dumps(report, indent=2))
-                    raise DivergenceError(
-                        f"non-finite learner metrics {sorted(bad)} in the episode ending at env step {env_step:,}; "
-                        f"stopped without saving this state. Report: {run_dir / 'divergence.json'}; last good "
-                        f"checkpoint: agent step {ckpt.latest_step()}")
+                if n_done == ep_steps:  # a steady-state episode: one update per agent step, no catch-up
+                    totals["steady_fps"].append(shared["fps"])
+                    totals["steady_env_ms"].append(shared["env_ms"])
+                    totals["steady_learner_ms"].append(shared["learner_ms"])
+                for k in diverged:
+                    alive[k] = False
+                    bad = json.loads((dirs[k] / "divergence.json").read_text())["non_finite"]
+                    msg = (f"non-finite learner metrics {bad} in the episode ending at env step {env_step:,}; "
+                           f"stopped without saving this state. Report: {dirs[k] / 'divergence.json'}; last good "
+                           f"checkpoint: agent step {ckpts[k].latest_step()}")
+                    if not alive.any():
+                        raise DivergenceError(msg if n == 1 else f"seed {cfgs[k].seed}, the last one left: {msg}")
+                    say(f"[run] seed {cfgs[k].seed} diverged and is dropped (the other seeds go on): {msg}")
                 if bar is not None:
-                    last = loop["last_eval_return"]
-                    bar.set_postfix(ret=f"{ep_return:.0f}", eval="-" if last is None else f"{last:.0f}",
-                                    fps=f"{row['fps']:.0f}")
+                    last = mean_last_eval()
+                    bar.set_postfix(ret=f"{ep_return[alive].mean():.0f}", eval="-" if last is None else f"{last:.0f}",
+                                    fps=f"{shared['fps'] * alive.sum():.0f}")
                 loop["episode"] += 1
-                acc = zero_acc(names)
+                acc = zero_acc(names, n)
                 t_env = t_learn = 0.0
-                ep_return, ep_steps = 0.0, 0
+                ep_return, ep_steps = np.zeros(n), 0
                 if env_step >= loop["next_eval"]:
                     te = time.time()
                     run_eval()
@@ -418,31 +594,35 @@ def train(cfg: RunConfig, resume: str | Path | None = None, progress: bool = Tru
                 if stop.signal is not None and loop["agent_step"] < total_agent_steps:
                     checkpoint()
                     say(f"[run] checkpoint written at agent step {loop['agent_step']:,}; resume with "
-                        f"--resume {run_dir}")
-                    return run_dir
+                        f"--resume {where}")
+                    return dirs[0] if n == 1 else dirs
                 if stop_after is not None and env_step >= stop_after and loop["agent_step"] < total_agent_steps:
                     checkpoint()
-                    say(f"[run] stopped after {env_step:,} env steps (--stop-after); resume with --resume {run_dir}")
-                    return run_dir
+                    say(f"[run] stopped after {env_step:,} env steps (--stop-after); resume with --resume {where}")
+                    return dirs[0] if n == 1 else dirs
                 t_start_episode = time.time()
-                obs = env.reset()
-                buffer = replay.start_episode(buffer, obs[..., -3:])
+                obs = pool.reset()
+                buffer = replay.start_episode_n(buffer, obs[..., -3:])
             # ------------------------------ end of run ---------------------------------------------------
-            if eval_csv_last_step(run_dir) != loop["agent_step"] * ar:
+            first_alive = int(np.flatnonzero(alive)[0])
+            if eval_csv_last_step(dirs[first_alive]) != loop["agent_step"] * ar:
                 run_eval()
             loop["wall_time"] = time.time() - wall0
             checkpoint(mid_episode=False)
-            write_timing(run_dir, cfg, ar, totals, time.time() - session_start)
+            for k in np.flatnonzero(alive):
+                write_timing(dirs[k], cfgs[k], ar, totals, time.time() - session_start, n_seeds=n)
     finally:
         if bar is not None:
             bar.close()
-        tb.close()
-        ckpt.close()
-        for e in [env, *eval_envs]:
-            e.close()
-    say(f"[run] done: {loop['agent_step'] * ar:,} env steps in {loop['wall_time']:.0f} s; "
-        f"final eval return {loop['last_eval_return']:.1f}; run dir {run_dir}")  # noqa: E501
-    return run_dir
+        for tb in tbs:
+            tb.close()
+        for ck in ckpts:
+            ck.close()
+        pool.close()
+    last = mean_last_eval()
+    say(f"[run] done: {loop['agent_step'] * ar:,} env steps in {loop['wall_time']:.0f} s; final eval return "
+        + (f"{last:.1f}" if n == 1 else f"{last:.1f} (mean of {int(alive.sum())} seeds)") + f"; run dir {where}")
+    return dirs[0] if n == 1 else dirs
 
 
 def split_checkpoint_path(source) -> tuple[Path, int | None]:
@@ -475,7 +655,7 @@ def load_conv_trunk(state, source) -> "learner.TrainState":
                          target_encoder={**state.target_encoder, "trunk": copy(trunk)})
 
 
-def write_timing(run_dir, cfg, ar, totals, wall_s):
+def write_timing(run_dir, cfg, ar, totals, wall_s, n_seeds: int = 1):
     """timing.json: where this session's wall time went, and the steady-state frame rate."""
     med = lambda xs: float(np.median(xs)) if xs else None  # noqa: E731
     out = {
@@ -484,11 +664,16 @@ def write_timing(run_dir, cfg, ar, totals, wall_s):
         "env_steps": totals["agent_steps"] * ar, "wall_s": wall_s,
         "env_s": totals["env_s"], "learner_wait_s": totals["learner_wait_s"], "eval_s": totals["eval_s"],
         "checkpoint_s": totals["checkpoint_s"],
+        "n_seeds": n_seeds,
         "env_frames_per_s_overall": totals["agent_steps"] * ar / max(wall_s, 1e-9),
+        "env_frames_per_s_overall_all_seeds": n_seeds * totals["agent_steps"] * ar / max(wall_s, 1e-9),
         "steady_state": {"episodes": len(totals["steady_fps"]), "env_frames_per_s": med(totals["steady_fps"]),
+                         "env_frames_per_s_all_seeds": None if not totals["steady_fps"]
+                         else n_seeds * med(totals["steady_fps"]),
                          "env_ms_per_agent_step": med(totals["steady_env_ms"]),
                          "learner_wait_ms_per_agent_step": med(totals["steady_learner_ms"])},
-        "notes": "env_s: host time in env.step (render + physics); learner_wait_s: host time in act + update "
+        "notes": "per seed (this run directory) unless '_all_seeds'; env_s: host time stepping the envs of all "
+                 "seeds (render + physics; parallel worker processes for several seeds); learner_wait_s: host time in act + update "
                  "dispatch, i.e. waiting for the device (the update overlaps env.step); medians over episodes "
                  "with exactly one update per agent step.",
     }

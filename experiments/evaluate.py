@@ -50,7 +50,7 @@ def main(argv=None) -> int:
         step = ck.latest_step() if step is None else step
         state, loop, _ = ck.restore(template, step=step)
         ck.close()
-        returns, frames = training.evaluate(state, envs, record=args.video)
+        returns, frames = training.evaluate_envs(state, envs, record=args.video)
     except (training.ResumeError, CheckpointError, UnknownTaskError, GLBackendError, BackgroundSourceError,
             ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -2,7 +2,9 @@
 
     python -m experiments.run --task cheetah_run
     python -m experiments.run --task walker_walk --seed 1 --env-steps 100000 --loss-form paper
+    python -m experiments.run --task cheetah_run --seeds 5          (seeds 0-4 in one process, one vmapped update)
     python -m experiments.run --resume runs/cheetah_run/ambs_official_seed0_20261213-170000
+    python -m experiments.run --resume runs/cheetah_run/ambs_official_5seeds_20261213-170000   (all its seeds)
 
 Budgets are environment (simulator) steps; one agent step = action-repeat environment steps.
 """
@@ -28,6 +30,11 @@ def build_parser() -> argparse.ArgumentParser:
     a("--task", help=f"dm-control task as domain_task, e.g. cheetah_run (default {d.task}); 'synthetic' is a "
                      "tiny pixel task without rendering, for smoke tests")
     a("--seed", type=int, help=f"random seed (default {d.seed})")
+    a("--seeds", type=parse_seeds, metavar="N | S1,S2,..",
+      help="train several independent seeds in one process: N (= seeds --seed .. --seed+N-1) or a list; each "
+           "seed gets its own run directory <group>/seed<k> with the usual logs and checkpoints")
+    a("--env-workers", choices=["auto", "on", "off"],
+      help="step each seed's environments in its own worker process (auto: on for several dm-control seeds)")
     a("--env-steps", type=int, help=f"total ENVIRONMENT steps (default {d.env_steps:,})")
     a("--action-repeat", type=int, help="override the task's action repeat (default: the task preset)")
     a("--agent", choices=["ambs", "sac", "drq", "dbc", "dbc_drq"],
@@ -66,8 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
                                        "held-out set of the training source)")
     a("--allow-background-overlap", dest="allow_background_overlap", action="store_true",
       help="permit evaluation clips that are also training clips")
-    a("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its latest checkpoint "
-                                          "(same config; --env-steps may be raised)")
+    a("--resume", metavar="RUN_DIR", nargs="+",
+      help="continue the run in RUN_DIR from its latest checkpoint (same config; --env-steps may be raised); a "
+           "multi-seed group directory or several run directories continue together in one process")
     a("--stop-after", type=int, metavar="ENV_STEPS",
       help="checkpoint and exit after this many env steps in total (split a long run into jobs; --resume it)")
     a("--no-progress", dest="progress", action="store_false", help="no progress bar")
@@ -76,7 +84,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 LEARNER_FLAGS = {"loss_form", "freeze_conv"}
 PRESET_FLAGS = {"agent", "ablation"}
-SESSION_FLAGS = {"resume", "progress", "stop_after"}
+SESSION_FLAGS = {"resume", "progress", "stop_after", "seeds", "env_workers"}
+
+
+def parse_seeds(text: str) -> int | list[int]:
+    """'5' -> 5 (a count, counted from --seed in main); '0,1,2' -> [0, 1, 2]."""
+    try:
+        parts = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a number of seeds (5) or a list (0,1,2)") from None
+    if "," in text:
+        return parts
+    if not parts or parts[0] < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: at least 1 seed")
+    return parts[0]
 
 
 def config_from_args(ns: dict, base=None):
@@ -104,15 +125,23 @@ def main(argv=None) -> int:
     from ambs_jax.envs.backgrounds import BackgroundSourceError
 
     try:
-        if "resume" in ns:
-            saved = training.load_run_config(ns["resume"])
+        seeds = ns.get("seeds")
+        resume = ns.get("resume")
+        if resume is not None:
+            dirs = training.expand_resume_dirs(resume)
+            saved = training.load_run_config(dirs[0])
             cfg = config_from_args(ns, base=saved)
-            training.check_resume_config(saved, cfg)
+            if len(dirs) == 1:
+                training.check_resume_config(saved, cfg)
+            resume = dirs[0] if len(dirs) == 1 else dirs
         else:
             cfg = config_from_args(ns)
+        if seeds is not None:
+            seeds = list(range(cfg.seed, cfg.seed + seeds)) if isinstance(seeds, int) else seeds
         cfg.validate()
-        training.train(cfg, resume=ns.get("resume"), progress=ns.get("progress", True),
-                       stop_after=ns.get("stop_after"))
+        workers = {"auto": None, "on": True, "off": False}[ns.get("env_workers", "auto")]
+        training.train(cfg, resume=resume, progress=ns.get("progress", True), stop_after=ns.get("stop_after"),
+                       seeds=seeds, env_workers=workers)
     except (UnknownTaskError, GLBackendError, training.ResumeError, training.DivergenceError, ValueError,
             MemoryError, FileExistsError, CheckpointError,
             BackgroundSourceError) as e:
