@@ -96,6 +96,11 @@ def build_parser() -> argparse.ArgumentParser:
     a("--replay-batch", type=int, default=128, help="batch size of the timed replay.sample (default 128)")
     a("--replay-iters", type=int, default=None, help=f"calls per replay timing window (default "
                                                      f"{FULL['replay_iters']}; --quick {QUICK['replay_iters']})")
+    a("--seeds", default="", help="comma-separated numbers of seeds N (e.g. 1,2,5,10): also time ONE vmapped "
+                                  "update of N independent agents (as experiments.run --seeds N does) at the "
+                                  "first batch size; reports seed-updates/s. Default: skip")
+    a("--seed-strategies", default="vmap", help="with --seeds: comma-separated of vmap (what experiments.run "
+                                                "does) and unroll (n copies of the update in one program)")
     a("--seed", type=int, default=0, help="PRNG seed of the synthetic data and parameters")
     a("--out", default=None, help="JSON path (default results/benchmark_<device_kind>.json, device kind "
                                   "lowercased, spaces -> '_'; '_quick' is appended with --quick)")
@@ -119,6 +124,10 @@ def resolve(ns: argparse.Namespace) -> argparse.Namespace:
             setattr(ns, name, base[name])
     ns.batch_sizes = _ints(ns.batch_sizes)
     ns.fused = sorted(set([1] + _ints(ns.fused)))
+    ns.seeds = _ints(ns.seeds) if ns.seeds else []
+    ns.seed_strategies = [x for x in ns.seed_strategies.split(",") if x]
+    if not set(ns.seed_strategies) <= {"vmap", "unroll"}:
+        raise SystemExit(f"--seed-strategies: vmap and/or unroll, got {ns.seed_strategies}")
     for name in ("iters", "windows", "replay_iters", "replay_batch"):
         if getattr(ns, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} must be >= 1")
@@ -274,6 +283,45 @@ def bench_update(state, batch_size: int, k: int, ns, key, flops_k1: float | None
     return rec, carry["state"], flops
 
 
+def _unrolled(states, batches):
+    """The n seeds' updates as n separate sub-graphs of one program (no grouped convolutions)."""
+    n = batches.reward.shape[0]
+    sl = lambda t, k: jax.tree_util.tree_map(lambda x: x[k], t)  # noqa: E731
+    outs = [learner._update(sl(states, k), sl(batches, k)) for k in range(n)]
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *outs)
+
+
+def bench_seeds(cfg, n: int, batch_size: int, ns, key, strategy: str = "vmap") -> dict:
+    """ONE jitted call updating n independent agents: `vmap` over a leading seed axis of state and batch
+    (convolutions with per-seed weights become grouped convolutions), or `unroll` (n copies in one program)."""
+    states = [with_precision(learner.create(cfg, OBS_SHAPE, ACTION_DIM, jax.random.fold_in(key, i)), ns.precision)
+              for i in range(n)]
+    state = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+    del states
+    batch = synthetic(jax.random.fold_in(key, 10_000 + n), (n, batch_size))
+    fn = jax.jit(jax.vmap(learner._update) if strategy == "vmap" else _unrolled, donate_argnums=0)
+    t0 = time.perf_counter()
+    compiled = fn.lower(state, batch).compile()
+    compile_s = time.perf_counter() - t0
+    carry = {"state": state}
+
+    def calls(c):
+        s, m = carry["state"], None
+        for _ in range(c):
+            s, m = compiled(s, batch)
+        jax.block_until_ready((s, m))
+        carry["state"] = s
+        return m
+
+    metrics = calls(max(1, ns.warmup))
+    med, times = _median_window(lambda: calls(ns.iters), ns.windows)
+    per_call = med / ns.iters
+    return {"n_seeds": n, "strategy": strategy, "batch_size": batch_size, "compile_s": compile_s, "ms_per_call": 1e3 * per_call,
+            "seed_updates_per_s": n / per_call, "ms_per_seed_update": 1e3 * per_call / n,
+            "metrics_finite": bool(all(np.all(np.isfinite(np.asarray(v)))
+                                       for v in jax.tree_util.tree_leaves(metrics)))}
+
+
 # ----------------------------------------------------------------------------------------------------------
 # the replay
 # ----------------------------------------------------------------------------------------------------------
@@ -383,6 +431,9 @@ def table(result: dict) -> str:
         lines.append(f"{r['batch_size']:>6} {r['fused_k']:>3} {r['compile_s']:>10.2f} {r['ms_per_update']:>10.3f} "
                      f"{r['updates_per_s']:>10.1f} {_fmt(gf, '>10.2f')} {_fmt(r['tflops_per_s'], '>8.2f')} "
                      f"{_fmt(pk, '>9.2f')}")
+    for r in result.get("seed_records") or []:
+        lines.append(f"{r['n_seeds']:>2} seeds {r['strategy']}, B={r['batch_size']}: {r['ms_per_call']:.3f} ms/call, "
+                     f"{r['seed_updates_per_s']:.0f} seed-updates/s ({r['ms_per_seed_update']:.3f} ms per seed)")
     rp = result.get("replay")
     if rp:
         lines.append(f"replay (capacity {rp['capacity']:,}, full): add {rp['add_ms']:.3f} ms (host inputs) / "
@@ -481,6 +532,14 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
         del state
 
+    seed_records = []
+    for strategy in ns.seed_strategies if ns.seeds else []:
+        for n in ns.seeds:
+            rec = bench_seeds(cfg, n, ns.batch_sizes[0], ns, jax.random.fold_in(k_state, 77), strategy)
+            seed_records.append(rec)
+            print(f"[benchmark] {n} seeds ({strategy}), B={rec['batch_size']}: {rec['ms_per_call']:.3f} ms per call "
+                  f"= {rec['seed_updates_per_s']:.0f} seed-updates/s", flush=True)
+
     rep = bench_replay(ns, k_replay) if ns.replay_capacity > 0 else None
 
     b128 = next((r for r in records if r["batch_size"] == 128 and r["fused_k"] == 1), None)
@@ -517,6 +576,7 @@ def main(argv: list[str] | None = None) -> int:
             "learner": dataclasses.asdict(cfg),
         },
         "records": records,
+        "seed_records": seed_records,
         "replay": rep,
         "reference": reference,
     }
