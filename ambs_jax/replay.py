@@ -87,9 +87,11 @@ def init(
     memory_fraction: float = 0.8,
     verbose: bool = False,
     n: int | None = None,
+    devices: int = 1,
 ) -> ReplayBuffer:
     """An empty buffer. frame_shape = (H, W, 3): ONE frame, not the stack. `n`: n independent buffers
-    stacked on a leading axis (one per seed; use them through `jax.vmap`, e.g. `add_n`).
+    stacked on a leading axis (one per seed; use them through `jax.vmap`, e.g. `add_n`), split over `devices`
+    devices for the memory check (jit it with `out_shardings` to allocate each device's part in place).
 
     `min_episode_length` (agent steps) sizes the ring of reset frames: episodes shorter than it are not
     supported (dm-control episodes all have ceil(1000 / action_repeat) steps).
@@ -98,10 +100,11 @@ def init(
     """
     if capacity < frame_stack + 2:
         raise ValueError(f"replay capacity {capacity} is too small: it must be at least {frame_stack + 2}")
-    need = nbytes(capacity, frame_shape, action_dim, min_episode_length, frame_stack) * (n or 1)
+    need = nbytes(capacity, frame_shape, action_dim, min_episode_length, frame_stack) * (n or 1) // devices
     if verbose:
         print(f"[replay] capacity {capacity:,} transitions" + (f" x {n} seeds" if n else "")
-              + f" -> {need / 2**30:.2f} GiB on {jax.devices()[0].platform}")
+              + f" -> {need / 2**30:.2f} GiB on {jax.devices()[0].platform}"
+              + (f" (on each of {devices} devices)" if devices > 1 else ""))
     if check_memory:
         free = available_bytes()
         if free is not None and need > memory_fraction * free:

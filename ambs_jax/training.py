@@ -87,9 +87,41 @@ def seed_slice(tree, k: int):
     return jax.tree_util.tree_map(lambda x: x[k], tree)
 
 
-def seed_abstract(tree):
-    """The shapes/dtypes/shardings of ONE seed of a stacked pytree (a restore template that allocates nothing)."""
-    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype, sharding=x.sharding), tree)
+def seed_abstract(tree, placement):
+    """Shapes/dtypes of ONE seed of a stacked pytree, placed by `placement` (a restore template that allocates
+    nothing)."""
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype, sharding=placement.one), tree)
+
+
+class Placement:
+    """Where the seed-stacked arrays live: all on the first device, or the seed axis sharded over `devices`
+    (a 1-D mesh; each device holds its seeds' TrainState and replay, the vmapped update runs without
+    communication). `stacked`: the sharding of seed-stacked arrays; `one`: that of one seed's arrays."""
+
+    def __init__(self, n_seeds: int, shard: bool | None = None):
+        devices = jax.devices()
+        if shard is None:
+            shard = len(devices) > 1 and n_seeds % len(devices) == 0
+        if shard and len(devices) > 1:
+            if n_seeds % len(devices):
+                raise ValueError(f"{n_seeds} seeds cannot be split evenly over {len(devices)} devices: pass a "
+                                 f"multiple of {len(devices)} seeds, or --shard-seeds off")
+            from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+            mesh = Mesh(np.array(devices), ("seed",))
+            self.devices = devices
+            self.stacked, self.one = NamedSharding(mesh, PartitionSpec("seed")), NamedSharding(mesh, PartitionSpec())
+        else:
+            self.devices = devices[:1]
+            self.stacked = self.one = jax.sharding.SingleDeviceSharding(devices[0])
+
+    def put(self, tree):
+        return jax.device_put(tree, self.stacked)
+
+    def describe(self) -> str:
+        d = self.devices[0]
+        return (f"{len(self.devices)} x {d.device_kind}, seeds sharded" if len(self.devices) > 1
+                else f"{d.device_kind}") + f" ({jax.default_backend()})"
 
 
 @partial(jax.jit, donate_argnums=0)
@@ -106,9 +138,10 @@ def metric_names(states, obs_shape, action_dim, batch_size=2) -> list[str]:
     return sorted(m)
 
 
-def zero_acc(names, n: int):
+def zero_acc(names, n: int, placement=None):
     acc = {k: jnp.zeros((n,), jnp.float32) for k in names} | {"n_updates": jnp.zeros((n,), jnp.int32)}
-    return jax.device_put(acc, jax.devices()[0])  # committed, like the update's outputs: one compilation
+    # committed, like the update's outputs: one compilation
+    return jax.device_put(acc, placement.stacked if placement else jax.devices()[0])
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -324,13 +357,14 @@ PER_SEED_LOOP_KEYS = ("env_rng", "eval_rng", "np_rng", "last_eval_return")
 
 
 def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = False, stop_after: int | None = None,
-          seeds=None, env_workers: bool | None = None):
+          seeds=None, env_workers: bool | None = None, shard_seeds: bool | None = None):
     """Train one agent per seed in one process; returns the run directory (one seed) or the list of them.
 
     `seeds`: e.g. [0, 1, 2, 3, 4] (default [cfg.seed]): the TrainStates and replay buffers are stacked on a
     leading axis and every update is ONE vmapped call; each seed has its own envs (worker processes when
     `env_workers`, default: several dm-control seeds), run directory, CSVs, TensorBoard, checkpoints and
-    videos, exactly as a one-seed run writes them. A seed whose metrics turn non-finite gets its
+    videos, exactly as a one-seed run writes them. With several local devices the seed axis is sharded over
+    them (`shard_seeds`, default: when the seeds split evenly). A seed whose metrics turn non-finite gets its
     divergence.json and is dropped from logging and checkpoints; the others go on (DivergenceError once none is
     left). `resume`: a run directory, a multi-seed group directory, or a list of run directories (cfg must
     match them, except env_steps, which may be raised; the replay keeps its capacity). `stop_after`:
@@ -349,8 +383,11 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
         replay_capacity = caps.pop()
     else:
         cfgs = seed_configs(cfg, [cfg.seed] if seeds is None else seeds)
+        placement = Placement(len(cfgs), shard_seeds)  # refuses an uneven split before anything is written
         dirs = make_run_dirs(cfgs)
     n = len(cfgs)
+    if resume is not None:
+        placement = Placement(n, shard_seeds)
 
     try:
         pool = make_pool(cfgs, env_workers)
@@ -370,7 +407,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     where = dirs[0] if n == 1 else dirs[0].parent
     say(f"[run] {cfg.task}: action repeat {ar}, {cfg.env_steps:,} env steps = {total_agent_steps:,} agent steps"
         + (f", {n} seeds {[c.seed for c in cfgs]}" if n > 1 else "")
-        + f", device {jax.devices()[0].device_kind} ({jax.default_backend()}), run dir {where}")
+        + f", device {placement.describe()}, run dir {where}")
 
     states, act_keys = [], []
     for c in cfgs:
@@ -384,10 +421,12 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
         say(f"[run] conv trunk initialised from {cfg.init_encoder}" + (" (frozen)" if cfg.learner.freeze_conv else ""))
     state, k_act = stack(states), jnp.stack(act_keys)
     del states
-    buffer = replay.init(capacity, frame_shape, action_dim, max_episode, verbose=not quiet, n=n)
+    # made in place: with the seeds sharded, each device allocates only its own seeds' buffers
+    buffer = jax.jit(partial(replay.init, capacity, frame_shape, action_dim, max_episode, verbose=not quiet, n=n,
+                             devices=len(placement.devices)), out_shardings=placement.stacked)()
     # committed to the device, as the arrays a checkpoint restores are: jit keys its cache on committedness, so a
     # fresh and a resumed run then share one compilation of each step (a mix compiled the update 3 times on resume)
-    state, buffer, k_act = jax.device_put((state, buffer, k_act), jax.devices()[0])  # aliases: no copy
+    state, buffer, k_act = placement.put((state, buffer, k_act))  # one device: aliases, no copy
     names = metric_names(state, obs_shape, action_dim)
     np_rngs = [np.random.default_rng(c.seed) for c in cfgs]
     last_eval: list = [None] * n
@@ -404,7 +443,8 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                               + ", ".join(f"{d}: {s}" for d, s in zip(dirs, latest)) + "): resume them one by one")
         restored_all = True
         for k, ck in enumerate(ckpts):
-            s_k, loop_k, r_k = ck.restore(seed_abstract(state), seed_abstract(buffer) if cfg.save_replay else None)
+            s_k, loop_k, r_k = ck.restore(seed_abstract(state, placement),
+                                         seed_abstract(buffer, placement) if cfg.save_replay else None)
             state = put_seed(state, k, s_k)
             if r_k is not None:
                 buffer = put_seed(buffer, k, r_k)
@@ -467,7 +507,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
         xs = [x for x, a in zip(last_eval, alive) if a and x is not None]
         return float(np.mean(xs)) if xs else None
 
-    acc = zero_acc(names, n)
+    acc = zero_acc(names, n, placement)
     totals = {"env_s": 0.0, "learner_wait_s": 0.0, "eval_s": 0.0, "checkpoint_s": 0.0, "agent_steps": 0,
               "steady_fps": [], "steady_env_ms": [], "steady_learner_ms": []}
     t_env = t_learn = 0.0
@@ -578,7 +618,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                     bar.set_postfix(ret=f"{ep_return[alive].mean():.0f}", eval="-" if last is None else f"{last:.0f}",
                                     fps=f"{shared['fps'] * alive.sum():.0f}")
                 loop["episode"] += 1
-                acc = zero_acc(names, n)
+                acc = zero_acc(names, n, placement)
                 t_env = t_learn = 0.0
                 ep_return, ep_steps = np.zeros(n), 0
                 if env_step >= loop["next_eval"]:

@@ -33,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     a("--seeds", type=parse_seeds, metavar="N | S1,S2,..",
       help="train several independent seeds in one process: N (= seeds --seed .. --seed+N-1) or a list; each "
            "seed gets its own run directory <group>/seed<k> with the usual logs and checkpoints")
+    a("--shard-seeds", choices=["auto", "on", "off"],
+      help="with several local GPUs, shard the seed axis over them (auto: when the seeds split evenly)")
     a("--env-workers", choices=["auto", "on", "off"],
       help="step each seed's environments in its own worker process (auto: on for several dm-control seeds)")
     a("--env-steps", type=int, help=f"total ENVIRONMENT steps (default {d.env_steps:,})")
@@ -84,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 LEARNER_FLAGS = {"loss_form", "freeze_conv"}
 PRESET_FLAGS = {"agent", "ablation"}
-SESSION_FLAGS = {"resume", "progress", "stop_after", "seeds", "env_workers"}
+SESSION_FLAGS = {"resume", "progress", "stop_after", "seeds", "env_workers", "shard_seeds"}
 
 
 def parse_seeds(text: str) -> int | list[int]:
@@ -139,9 +141,10 @@ def main(argv=None) -> int:
         if seeds is not None:
             seeds = list(range(cfg.seed, cfg.seed + seeds)) if isinstance(seeds, int) else seeds
         cfg.validate()
-        workers = {"auto": None, "on": True, "off": False}[ns.get("env_workers", "auto")]
+        tri = {"auto": None, "on": True, "off": False}
         training.train(cfg, resume=resume, progress=ns.get("progress", True), stop_after=ns.get("stop_after"),
-                       seeds=seeds, env_workers=workers)
+                       seeds=seeds, env_workers=tri[ns.get("env_workers", "auto")],
+                       shard_seeds=tri[ns.get("shard_seeds", "auto")])
     except (UnknownTaskError, GLBackendError, training.ResumeError, training.DivergenceError, ValueError,
             MemoryError, FileExistsError, CheckpointError,
             BackgroundSourceError) as e:
