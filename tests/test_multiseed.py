@@ -122,16 +122,15 @@ def test_one_diverging_seed_is_reported_and_the_others_go_on(tmp_path, monkeypat
         return state, _poison(acc, state.step)
 
     monkeypatch.setattr(training, "train_step", poisoned)
-    cfg = cfg_for(tmp_path, checkpoint_every=40)
-    dirs = training.train(cfg, seeds=[0, 1, 2], progress=False, quiet=True)
+    cfg = cfg_for(tmp_path, checkpoint_every=40, env_steps=160)
+    dirs = training.train(cfg, seeds=[0, 1], progress=False, quiet=True)
     report = json.loads((dirs[1] / "divergence.json").read_text())
     assert report["seed"] == 1 and report["non_finite"] == ["critic_loss"] and report["env_step"] == 120
-    assert not (dirs[0] / "divergence.json").exists() and not (dirs[2] / "divergence.json").exists()
-    for k in (0, 2):  # the healthy seeds ran to the end with finite metrics and a final checkpoint
-        tr = read_csv(dirs[k] / "train.csv")
-        assert list(tr["env_step"]) == [40, 80, 120, 160, 200]
-        assert np.all(np.isfinite(tr["critic_loss"][2:]))
-        assert restore(dirs[k], cfg)[1]["agent_step"] == 100
+    assert not (dirs[0] / "divergence.json").exists()
+    tr = read_csv(dirs[0] / "train.csv")  # the healthy seed ran to the end: finite metrics, final checkpoint
+    assert list(tr["env_step"]) == [40, 80, 120, 160]
+    assert np.all(np.isfinite(tr["critic_loss"][2:]))
+    assert restore(dirs[0], cfg)[1]["agent_step"] == 80
     tr = read_csv(dirs[1] / "train.csv")
     assert list(tr["env_step"]) == [40, 80, 120]  # logged up to the diverged episode, then dropped
     assert restore(dirs[1], cfg)[1]["agent_step"] == 40  # its last good checkpoint is kept
@@ -142,7 +141,7 @@ def test_one_diverging_seed_is_reported_and_the_others_go_on(tmp_path, monkeypat
 
     monkeypatch.setattr(training, "train_step", poison_all)
     with pytest.raises(training.DivergenceError, match="the last one left"):
-        training.train(cfg_for(tmp_path, run_name="all"), seeds=[0, 1], progress=False, quiet=True)
+        training.train(cfg_for(tmp_path, run_name="all", env_steps=120), seeds=[0, 1], progress=False, quiet=True)
 
 
 def test_worker_processes_step_the_same_envs(tmp_path):

@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# One device call: a multi-seed learning run; on timeout (SIGTERM) the run checkpoints and exits cleanly, and a
+# later call on the same warm machine continues it with --resume. The CSVs and configs come back as one tarball.
+# usage: bash results/scripts/gpu_learn.sh TASK SEEDS ENV_STEPS LIMIT_S [extra experiments.run flags]
+set -u
+task=$1; seeds=$2; steps=$3; lim=$4; shift 4
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name --format=csv,noheader; date -u
+name="${task}_${seeds}seeds_${steps}$(echo "$@" | tr -d ' -')"
+if [ -d "/tmp/runs/$name" ]; then
+  timeout -s TERM "$lim" python -m experiments.run --resume "/tmp/runs/$name" --env-steps "$steps" --no-progress "$@" 2>&1 | grep -v absl | tail -25
+else
+  timeout -s TERM "$lim" python -m experiments.run --task "$task" --seeds "$seeds" --env-steps "$steps" \
+    --checkpoint-every 0 --no-video --log-dir /tmp/runs --run-name "$name" --no-progress "$@" 2>&1 | grep -v absl | tail -25
+fi
+cd /tmp/runs && tar czf "$OUT/$name.tgz" --exclude=checkpoints --exclude=tb --exclude=videos "$name" && ls -la "$OUT"
