@@ -56,6 +56,22 @@ def _train_step(state, buffer, acc, schedule_step, batch_size: int):
 
 
 def _train_step_seeds(states, buffers, accs, schedule_step, batch_size: int):
+    """All seeds' updates in one program, the update UNROLLED over the seeds (n copies of the one-seed graph):
+    each seed runs exactly the kernels of a one-seed run. The replay sampling is vmapped (a batched gather)."""
+    n = accs["n_updates"].shape[0]
+    batches = jax.vmap(lambda b, s: replay.sample(b, jax.random.fold_in(s.rng, SAMPLE_SALT), batch_size))(
+        buffers, states)
+    outs = []
+    for k in range(n):
+        state, m = learner._update(seed_slice(states, k), seed_slice(batches, k), schedule_step)
+        acc = seed_slice(accs, k)
+        outs.append((state, {key: acc[key] + m[key] for key in m} | {"n_updates": acc["n_updates"] + 1}))
+    return stack([o[0] for o in outs]), stack([o[1] for o in outs])
+
+
+def _train_step_seeds_vmap(states, buffers, accs, schedule_step, batch_size: int):
+    """The same, vmapped over the seeds: one batched graph; convolutions with per-seed weights become grouped
+    convolutions, measured 2.1x slower per seed than one seed's update on an H100 (results/README.md)."""
     return jax.vmap(lambda s, b, a: _train_step(s, b, a, schedule_step, batch_size))(states, buffers, accs)
 
 
@@ -63,6 +79,25 @@ def _train_step_seeds(states, buffers, accs, schedule_step, batch_size: int):
 # separate calls (loop-carried copies of the whole state); the K catch-up updates are K calls.
 train_step = jax.jit(_train_step_seeds, donate_argnums=(0, 2), static_argnames="batch_size")
 train_step.__doc__ = "train_step(states, buffers, accs, schedule_step, batch_size) -> (states, accs): all seeds."
+train_step_vmap = jax.jit(_train_step_seeds_vmap, donate_argnums=(0, 2), static_argnames="batch_size")
+SEED_UPDATES = ("unroll", "vmap")
+
+
+def make_step_fn(placement, seed_update: str):
+    """The jitted all-seeds update for this placement. Seeds sharded over several devices: `shard_map` over
+    the seed axis, so each device runs the update of its own seeds only (no communication)."""
+    if len(placement.devices) == 1:
+        return train_step if seed_update == "unroll" else train_step_vmap
+    from jax.sharding import PartitionSpec as P
+
+    body = _train_step_seeds if seed_update == "unroll" else _train_step_seeds_vmap
+
+    def sharded(states, buffers, accs, schedule_step, batch_size):
+        return jax.shard_map(partial(body, batch_size=batch_size), mesh=placement.mesh,
+                             in_specs=(P("seed"), P("seed"), P("seed"), P()), out_specs=P("seed"))(
+            states, buffers, accs, schedule_step)
+
+    return jax.jit(sharded, donate_argnums=(0, 2), static_argnames="batch_size")
 
 
 @jax.jit
@@ -108,7 +143,7 @@ class Placement:
                                  f"multiple of {len(devices)} seeds, or --shard-seeds off")
             from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-            mesh = Mesh(np.array(devices), ("seed",))
+            self.mesh = mesh = Mesh(np.array(devices), ("seed",))
             self.devices = devices
             self.stacked, self.one = NamedSharding(mesh, PartitionSpec("seed")), NamedSharding(mesh, PartitionSpec())
         else:
@@ -357,19 +392,22 @@ PER_SEED_LOOP_KEYS = ("env_rng", "eval_rng", "np_rng", "last_eval_return")
 
 
 def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = False, stop_after: int | None = None,
-          seeds=None, env_workers: bool | None = None, shard_seeds: bool | None = None):
+          seeds=None, env_workers: bool | None = None, shard_seeds: bool | None = None, seed_update: str = "unroll"):
     """Train one agent per seed in one process; returns the run directory (one seed) or the list of them.
 
     `seeds`: e.g. [0, 1, 2, 3, 4] (default [cfg.seed]): the TrainStates and replay buffers are stacked on a
     leading axis and every update is ONE vmapped call; each seed has its own envs (worker processes when
     `env_workers`, default: several dm-control seeds), run directory, CSVs, TensorBoard, checkpoints and
     videos, exactly as a one-seed run writes them. With several local devices the seed axis is sharded over
-    them (`shard_seeds`, default: when the seeds split evenly). A seed whose metrics turn non-finite gets its
+    them (`shard_seeds`, default: when the seeds split evenly). `seed_update`: "unroll" (default: every seed
+    runs a one-seed run's kernels) or "vmap" (one batched graph; slower on GPU and CPU, see `train_step_vmap`). A seed whose metrics turn non-finite gets its
     divergence.json and is dropped from logging and checkpoints; the others go on (DivergenceError once none is
     left). `resume`: a run directory, a multi-seed group directory, or a list of run directories (cfg must
     match them, except env_steps, which may be raised; the replay keeps its capacity). `stop_after`:
     checkpoint and return once this many env steps are done; `--resume` continues exactly."""
     cfg.validate()
+    if seed_update not in SEED_UPDATES:
+        raise ValueError(f"seed_update={seed_update!r}: choose one of {SEED_UPDATES}")
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     replay_capacity = None
     if resume is not None:
@@ -388,6 +426,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     n = len(cfgs)
     if resume is not None:
         placement = Placement(n, shard_seeds)
+    step_fn = make_step_fn(placement, seed_update)
 
     try:
         pool = make_pool(cfgs, env_workers)
@@ -541,7 +580,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                     sched = jnp.int32(step)
                     if loop.get("catchup_remaining"):  # a catch-up interrupted by a signal: finish it first
                         for _ in range(loop.pop("catchup_remaining")):
-                            state, acc = train_step(state, buffer, acc, jnp.int32(loop["catchup_step"]),
+                            state, acc = step_fn(state, buffer, acc, jnp.int32(loop["catchup_step"]),
                                                     batch_size=cfg.batch_size)
                     for i in range(n_up):
                         if n_up > 1 and i % CATCHUP_POLL == 0 and i:
@@ -549,7 +588,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                             if stop.signal is not None:
                                 loop["catchup_remaining"], loop["catchup_step"] = n_up - i, step
                                 break
-                        state, acc = train_step(state, buffer, acc, sched, batch_size=cfg.batch_size)
+                        state, acc = step_fn(state, buffer, acc, sched, batch_size=cfg.batch_size)
                 if not alive.all():  # a diverged seed's NaN actions would upset its simulator
                     action = np.where(alive[:, None], action, 0.0).astype(np.float32)
                 t1 = time.time()

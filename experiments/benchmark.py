@@ -99,8 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
     a("--seeds", default="", help="comma-separated numbers of seeds N (e.g. 1,2,5,10): also time ONE vmapped "
                                   "update of N independent agents (as experiments.run --seeds N does) at the "
                                   "first batch size; reports seed-updates/s. Default: skip")
-    a("--seed-strategies", default="vmap", help="with --seeds: comma-separated of vmap (what experiments.run "
-                                                "does) and unroll (n copies of the update in one program)")
+    a("--seed-strategies", default="vmap", help="with --seeds: comma-separated of vmap (one batched update; "
+                                                "per-seed conv weights become grouped convolutions), map "
+                                                "(lax.map: the seeds' updates one after another in one call) "
+                                                "and unroll (n copies of the update in one program)")
     a("--seed", type=int, default=0, help="PRNG seed of the synthetic data and parameters")
     a("--out", default=None, help="JSON path (default results/benchmark_<device_kind>.json, device kind "
                                   "lowercased, spaces -> '_'; '_quick' is appended with --quick)")
@@ -126,8 +128,8 @@ def resolve(ns: argparse.Namespace) -> argparse.Namespace:
     ns.fused = sorted(set([1] + _ints(ns.fused)))
     ns.seeds = _ints(ns.seeds) if ns.seeds else []
     ns.seed_strategies = [x for x in ns.seed_strategies.split(",") if x]
-    if not set(ns.seed_strategies) <= {"vmap", "unroll"}:
-        raise SystemExit(f"--seed-strategies: vmap and/or unroll, got {ns.seed_strategies}")
+    if not set(ns.seed_strategies) <= {"vmap", "map", "unroll"}:
+        raise SystemExit(f"--seed-strategies: of vmap, map, unroll; got {ns.seed_strategies}")
     for name in ("iters", "windows", "replay_iters", "replay_batch"):
         if getattr(ns, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} must be >= 1")
@@ -299,7 +301,9 @@ def bench_seeds(cfg, n: int, batch_size: int, ns, key, strategy: str = "vmap") -
     state = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
     del states
     batch = synthetic(jax.random.fold_in(key, 10_000 + n), (n, batch_size))
-    fn = jax.jit(jax.vmap(learner._update) if strategy == "vmap" else _unrolled, donate_argnums=0)
+    fns = {"vmap": jax.vmap(learner._update), "unroll": _unrolled,
+           "map": lambda s, b: jax.lax.map(lambda sb: learner._update(*sb), (s, b))}
+    fn = jax.jit(fns[strategy], donate_argnums=0)
     t0 = time.perf_counter()
     compiled = fn.lower(state, batch).compile()
     compile_s = time.perf_counter() - t0

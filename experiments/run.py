@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
            "seed gets its own run directory <group>/seed<k> with the usual logs and checkpoints")
     a("--shard-seeds", choices=["auto", "on", "off"],
       help="with several local GPUs, shard the seed axis over them (auto: when the seeds split evenly)")
+    a("--seed-update", choices=["unroll", "vmap"],
+      help="how several seeds' updates share one call: unroll (default; each seed runs one-seed kernels) or "
+           "vmap (one batched graph with grouped convolutions: slower, see results/README.md)")
     a("--env-workers", choices=["auto", "on", "off"],
       help="step each seed's environments in its own worker process (auto: on for several dm-control seeds)")
     a("--env-steps", type=int, help=f"total ENVIRONMENT steps (default {d.env_steps:,})")
@@ -86,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 LEARNER_FLAGS = {"loss_form", "freeze_conv"}
 PRESET_FLAGS = {"agent", "ablation"}
-SESSION_FLAGS = {"resume", "progress", "stop_after", "seeds", "env_workers", "shard_seeds"}
+SESSION_FLAGS = {"resume", "progress", "stop_after", "seeds", "env_workers", "shard_seeds", "seed_update"}
 
 
 def parse_seeds(text: str) -> int | list[int]:
@@ -144,7 +147,7 @@ def main(argv=None) -> int:
         tri = {"auto": None, "on": True, "off": False}
         training.train(cfg, resume=resume, progress=ns.get("progress", True), stop_after=ns.get("stop_after"),
                        seeds=seeds, env_workers=tri[ns.get("env_workers", "auto")],
-                       shard_seeds=tri[ns.get("shard_seeds", "auto")])
+                       shard_seeds=tri[ns.get("shard_seeds", "auto")], seed_update=ns.get("seed_update", "unroll"))
     except (UnknownTaskError, GLBackendError, training.ResumeError, training.DivergenceError, ValueError,
             MemoryError, FileExistsError, CheckpointError,
             BackgroundSourceError) as e:

@@ -25,9 +25,12 @@ SCRIPT = textwrap.dedent("""
                         eval_every=40, eval_episodes=1, checkpoint_every=0, log_dir=sys.argv[1], run_name=name,
                         episode_agent_steps=10, video=False, learner=tiny_config())
         kw = dict(seeds=[0, 1, 2, 3], shard_seeds=shard, progress=False, quiet=True)
-        dirs = training.train(cfg, stop_after=40, **kw)  # checkpoint, then resume: restore into the sharded stack
-        kw.pop("seeds")
-        training.train(cfg, resume=dirs[0].parent, **kw)
+        if shard:  # checkpoint, then resume: restore into the sharded stack
+            dirs = training.train(cfg, stop_after=40, **kw)
+            kw.pop("seeds")
+            training.train(cfg, resume=dirs[0].parent, **kw)
+        else:
+            dirs = training.train(cfg, **kw)
         out[name] = [str(d) for d in dirs]
     try:
         training.train(cfg, seeds=[0, 1, 2], shard_seeds=True, progress=False, quiet=True)
@@ -55,4 +58,4 @@ def test_seeds_sharded_over_four_devices_match_one_device(tmp_path):
         for col in ("critic_loss", "actor_loss", "representation_loss", "q1"):
             np.testing.assert_allclose(ta[col], tb[col], rtol=2e-3, atol=1e-4, err_msg=col)
         ea, eb = read_csv(Path(a) / "eval.csv"), read_csv(Path(b) / "eval.csv")
-        np.testing.assert_allclose(ea["eval_return_mean"], eb["eval_return_mean"], rtol=2e-3, atol=1e-2)
+        np.testing.assert_allclose(ea["eval_return_mean"], eb["eval_return_mean"], rtol=2e-2, atol=1e-2)

@@ -10,8 +10,10 @@ unsafe); a worker builds its envs itself from the seed's `RunConfig` and never t
 """
 from __future__ import annotations
 
+import atexit
 import multiprocessing as mp
 import os
+import signal
 import traceback
 
 import numpy as np
@@ -114,6 +116,11 @@ class InProcessPool(_Pool):
 
 def _worker(conn, cfg):
     os.environ["JAX_PLATFORMS"] = "cpu"  # the worker only renders; the accelerator is the learner's
+    # Ctrl-C and `timeout` signal the whole process group: the parent handles them (checkpoint, then close the
+    # pool); a worker dying first would take its envs' RNG state with it. A worker ends on "close", when the
+    # parent's end of the pipe closes (EOF), or by SIGKILL.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         from ambs_jax import training
 
@@ -123,7 +130,10 @@ def _worker(conn, cfg):
         conn.send(("error", (e, traceback.format_exc())))
         return
     while True:
-        method, args = conn.recv()
+        try:
+            method, args = conn.recv()
+        except (EOFError, OSError):  # the parent is gone
+            return
         if method == "close":
             group.close()
             conn.send(("ok", None))
@@ -139,7 +149,8 @@ class WorkerError(RuntimeError):
 
 
 class ProcessPool(_Pool):
-    """One spawned worker process per seed config; raises the worker's own exception if building envs fails."""
+    """One spawned worker process per seed config; raises the worker's own exception if building envs fails.
+    Workers ignore SIGINT/SIGTERM (the parent checkpoints, then closes them)."""
 
     def __init__(self, cfgs):
         ctx = mp.get_context("spawn")
@@ -152,6 +163,7 @@ class ProcessPool(_Pool):
             child.close()
             self._conns.append(parent)
             self._procs.append(p)
+        atexit.register(self.close)  # runs before multiprocessing's own exit handler would wait on the workers
         try:
             for c in self._conns:
                 self._recv(c)
@@ -192,5 +204,7 @@ class ProcessPool(_Pool):
                 pass
             p.join(timeout=10)
             if p.is_alive():
-                p.terminate()
+                p.kill()  # SIGTERM is ignored by workers
+                p.join(timeout=5)
         self._conns, self._procs = [], []
+        atexit.unregister(self.close)
