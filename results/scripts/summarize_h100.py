@@ -1,0 +1,101 @@
+"""results/loop_h100.json + .png from the raw files of the 2026-12-13 H100 calls (results/raw/h100_20261213/).
+
+    python results/scripts/summarize_h100.py
+"""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from ambs_jax.logging import read_csv  # noqa: E402
+
+RAW = Path(__file__).resolve().parents[1] / "raw" / "h100_20261213"
+OUT = Path(__file__).resolve().parents[1] / "loop_h100"
+PREAMBLE = "bundle preamble of ../shared/device/bundle.sh tensorboardX==2.6.5 (+ scikit-video wheel), carry .whl .gl"
+
+
+def steady(csv):
+    """Medians over the episodes with exactly one update per agent step (no seed phase, no catch-up)."""
+    c = read_csv(RAW / csv)
+    steps_per_ep = np.diff(np.concatenate([[0], c["agent_step"]]))
+    keep = c["n_updates"] == steps_per_ep
+    return {"episodes": int(keep.sum()), "env_frames_per_s": float(np.median(c["fps"][keep])),
+            "env_ms_per_agent_step": float(np.median(c["env_ms"][keep])),
+            "learner_wait_ms_per_agent_step": float(np.median(c["learner_ms"][keep])),
+            "seed_phase_env_frames_per_s": float(np.median(c["fps"][c["n_updates"] == 0][1:]))}
+
+
+one = steady("cheetah_run_train_full.csv")
+five = steady("cheetah_5seeds_seed0_train.csv")
+walker = read_csv(RAW / "walker_walk_train.csv")
+seeds5 = json.loads((RAW / "benchmark_seeds5.json").read_text())["seed_records"][0]
+bench = json.loads((RAW.parents[1] / "benchmark_nvidia_h100_80gb_hbm3.json").read_text())
+b128 = next(r for r in bench["records"] if r["batch_size"] == 128 and r["fused_k"] == 1)
+out = {
+    "card": "NVIDIA H100 80GB HBM3 (16 host cores)", "date": "2026-12-13", "jax": "0.11.2",
+    "preamble": PREAMBLE,
+    "cheetah_run_1_seed": {
+        "command": "python -m experiments.run --task cheetah_run --env-steps 20000 --eval-every 10000 "
+                   "--checkpoint-every 0 --no-save-replay --log-dir /tmp/runs --run-name cheetah_run --no-progress "
+                   "(stopped by `timeout 100` at agent step 2,084, then --resume to 20,000; gpu_min.sh)",
+        **one,
+        "split": "per agent step (4 env frames): env (physics + 84x84 EGL render) ~1.9 ms runs on the host while "
+                 "the device computes; the host then waits ~10.7 ms for the update (+ act) of that step",
+    },
+    "cheetah_run_5_seeds_vmap": {
+        "command": "python -m experiments.run --task cheetah_run --env-steps 8000 --seeds 5 --eval-every 0 "
+                   "--eval-episodes 1 --checkpoint-every 0 --no-save-replay --no-video --log-dir /tmp/runs "
+                   "--run-name five --no-progress (seed update = vmap, the default at the time; stopped by "
+                   "`timeout 220` after 7,000 env steps)",
+        **five,
+        "env_frames_per_s_all_seeds": 5 * five["env_frames_per_s"],
+        "vs_5_sequential_single_runs": 5 * five["env_frames_per_s"] / one["env_frames_per_s"],
+    },
+    "vmapped_update_5_seeds_b128": {"command": json.loads((RAW / "benchmark_seeds5.json").read_text())["command"],
+                                    "ms_per_call": seeds5["ms_per_call"], "ms_per_seed": seeds5["ms_per_seed_update"],
+                                    "one_seed_update_ms": b128["ms_per_update"]},
+    "walker_walk_seed_phase_env_frames_per_s": float(walker["fps"][1]),
+    "targets": {"cheetah_env_frames_per_s": 2000, "released_pytorch_env_frames_per_s": 70,
+                "multi_seed_speedup_5_seeds": 3.0},
+    "verdict": "cheetah_run end to end: ~300 env frames/s (4.3x the released code's ~70) against the 2,000 target: "
+               "missed by 6.7x. Bound: the update (7.99 ms at B=128, benchmark) + act, 10.7 ms per agent step; "
+               "the env is 1.9 ms and hidden behind it. 5 seeds vmapped: 45 frames/s per seed, 225 in all = "
+               "0.75x five sequential runs (target 3x): missed; the vmapped update costs 15.8 ms per seed "
+               "(grouped convolutions), so the default became the unrolled update (one-seed kernels per seed), "
+               "not yet measured on the GPU.",
+}
+OUT.with_suffix(".json").write_text(json.dumps(out, indent=2))
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
+names = ["released\nPyTorch", "ambs_jax\n1 seed", "ambs_jax 5 seeds\n(vmap), total"]
+vals = [70, one["env_frames_per_s"], 5 * five["env_frames_per_s"]]
+bars = a.bar(names, vals, color=["gray", "tab:blue", "tab:orange"])
+a.axhline(2000, color="crimson", ls="--", label="target 2,000 frames/s (1 seed)")
+for r, v in zip(bars, vals):
+    a.annotate(f"{v:.0f}", (r.get_x() + r.get_width() / 2, v), ha="center", va="bottom")
+a.set_ylabel("env frames / s (steady state)")
+a.set_yscale("log")
+a.set_ylim(30, 4000)
+a.legend(fontsize=8)
+a.set_title("cheetah_run end to end, H100", fontsize=10)
+labels = ["1 seed", "5 seeds (vmap)"]
+env = [one["env_ms_per_agent_step"], five["env_ms_per_agent_step"]]
+learn = [one["learner_wait_ms_per_agent_step"], five["learner_wait_ms_per_agent_step"]]
+b.bar(labels, env, label="env step (host: physics + render)")
+b.bar(labels, learn, bottom=env, label="waiting for update + act (device)")
+for i in range(2):
+    b.annotate(f"{env[i]:.1f} + {learn[i]:.1f} ms", (i, env[i] + learn[i]), ha="center", va="bottom")
+b.set_ylabel("ms per agent step (4 env frames)")
+b.set_title("where an agent step's time goes", fontsize=10)
+b.legend(fontsize=8)
+fig.suptitle("ambs_jax training loop on an NVIDIA H100, 2026-12-13 (jax 0.11.2, batch 128, float32)", fontsize=10)
+fig.tight_layout()
+fig.savefig(OUT.with_suffix(".png"), dpi=110)
+print(json.dumps(out, indent=2)[:1500])
