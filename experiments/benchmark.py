@@ -103,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                 "per-seed conv weights become grouped convolutions), map "
                                                 "(lax.map: the seeds' updates one after another in one call) "
                                                 "and unroll (n copies of the update in one program)")
+    a("--breakdown", action="store_true", help="also time the update's stages alone (augment, critic target, "
+                                                "critic grad, representation grad, actor grad) at the first "
+                                                "batch size: a per-stage profile")
     a("--seed", type=int, default=0, help="PRNG seed of the synthetic data and parameters")
     a("--out", default=None, help="JSON path (default results/benchmark_<device_kind>.json, device kind "
                                   "lowercased, spaces -> '_'; '_quick' is appended with --quick)")
@@ -285,6 +288,63 @@ def bench_update(state, batch_size: int, k: int, ns, key, flops_k1: float | None
     return rec, carry["state"], flops
 
 
+def breakdown_stages(state, batch):
+    """The update's stages as separate pure functions of (state, batch), each run alone (a per-stage profile;
+    the stages of one update also share work XLA fuses, so the parts need not add up to the whole)."""
+    from ambs_jax import losses
+
+    cfg, nets = state.cfg, state.nets
+    k = jax.random.split(state.rng, 6)
+    b = batch.obs.shape[0]
+
+    def views(st, bt):
+        return learner.make_views(cfg, k[1], bt)
+
+    def target(st, bt):
+        _, nv = learner.make_views(cfg, k[1], bt)
+        return losses.critic_target(nets, cfg, st.encoder, st.target_encoder, st.target_critic["q"], st.actor,
+                                    st.log_alpha, nv, bt.reward, k[2])
+
+    def critic_grad(st, bt):
+        ov, _ = learner.make_views(cfg, k[1], bt)
+        params = {"encoder": st.encoder, "q": st.critic["q"]}
+        return jax.grad(lambda p: losses.critic_loss(p, nets, cfg, ov, bt.action, bt.reward)[0])(params)
+
+    def representation_grad(st, bt):
+        ov, nv = learner.make_views(cfg, k[1], bt)
+        params = {"encoder": {"trunk": st.encoder["trunk"], "head": st.encoder["head"]}, "model": st.model}
+        perm = jax.random.permutation(k[3], b)
+        return jax.grad(lambda p: losses.representation_loss(p, nets, cfg, st.encoder["eta"], st.actor, ov, nv[0],
+                                                             bt.action, bt.reward, perm, k[4])[0])(params)
+
+    def actor_grad(st, bt):
+        ov, _ = learner.make_views(cfg, k[1], bt)
+        conv, h = losses.encode(nets, st.encoder, ov[0])
+        z, _ = losses.critic_input(h, st.encoder["eta"], cfg)
+        return jax.grad(lambda a: losses.actor_loss(a, nets, cfg, conv, z, st.critic["q"], st.log_alpha, k[5])[0])(
+            st.actor)
+
+    stages = {"augment (4 views)": views, "critic target": target, "critic loss + grad": critic_grad,
+              "actor loss + grad": actor_grad}
+    if cfg.representation != "none":
+        stages["representation + model loss + grad"] = representation_grad
+    return stages
+
+
+def bench_breakdown(state, batch_size: int, ns, key) -> list[dict]:
+    batch = synthetic(key, (batch_size,))
+    out = []
+    for name, f in breakdown_stages(state, batch).items():
+        compiled = jax.jit(f).lower(state, batch).compile()
+        jax.block_until_ready(compiled(state, batch))
+        med, _ = _median_window(lambda: jax.block_until_ready([compiled(state, batch) for _ in range(ns.iters)]),
+                                ns.windows)
+        out.append({"stage": name, "batch_size": batch_size, "ms": 1e3 * med / ns.iters,
+                    "flops_xla": xla_flops(compiled)})
+        print(f"[benchmark] stage '{name}' B={batch_size}: {out[-1]['ms']:.3f} ms", flush=True)
+    return out
+
+
 def _unrolled(states, batches):
     """The n seeds' updates as n separate sub-graphs of one program (no grouped convolutions)."""
     n = batches.reward.shape[0]
@@ -435,6 +495,9 @@ def table(result: dict) -> str:
         lines.append(f"{r['batch_size']:>6} {r['fused_k']:>3} {r['compile_s']:>10.2f} {r['ms_per_update']:>10.3f} "
                      f"{r['updates_per_s']:>10.1f} {_fmt(gf, '>10.2f')} {_fmt(r['tflops_per_s'], '>8.2f')} "
                      f"{_fmt(pk, '>9.2f')}")
+    for r in result.get("stages") or []:
+        gf = f", XLA {r['flops_xla'] / 1e9:.1f} GFLOP" if r["flops_xla"] else ""
+        lines.append(f"stage {r['stage']:<38} B={r['batch_size']}: {r['ms']:8.3f} ms{gf}")
     for r in result.get("seed_records") or []:
         lines.append(f"{r['n_seeds']:>2} seeds {r['strategy']}, B={r['batch_size']}: {r['ms_per_call']:.3f} ms/call, "
                      f"{r['seed_updates_per_s']:.0f} seed-updates/s ({r['ms_per_seed_update']:.3f} ms per seed)")
@@ -536,6 +599,12 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
         del state
 
+    stages = []
+    if ns.breakdown:
+        state = with_precision(learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state), ns.precision)
+        stages = bench_breakdown(state, ns.batch_sizes[0], ns, jax.random.fold_in(k_data, 999))
+        del state
+
     seed_records = []
     for strategy in ns.seed_strategies if ns.seeds else []:
         for n in ns.seeds:
@@ -581,6 +650,7 @@ def main(argv: list[str] | None = None) -> int:
         },
         "records": records,
         "seed_records": seed_records,
+        "stages": stages,
         "replay": rep,
         "reference": reference,
     }

@@ -12,7 +12,7 @@ def _pos(x):
 def test_benchmark_quick(tmp_path):
     out, png = tmp_path / "b.json", tmp_path / "b.png"
     rc = benchmark.main(["--quick", "--tiny-net", "--fused", "1,2", "--iters", "2", "--windows", "2",
-                         "--warmup", "1", "--replay-capacity", "100", "--replay-iters", "5",
+                         "--warmup", "1", "--replay-capacity", "100", "--replay-iters", "5", "--breakdown",
                          "--out", str(out), "--plot", str(png)])
     assert rc == 0
     r = json.loads(out.read_text())
@@ -36,3 +36,6 @@ def test_benchmark_quick(tmp_path):
     ref = r["reference"]
     assert math.isclose(ref["ms_per_update"], 1000 / 18.5, rel_tol=1e-3) and ref["speedup_b128_k1"] is None
     assert png.exists() and png.stat().st_size > 1000
+    stages = {x["stage"]: x for x in r["stages"]}
+    assert {"critic target", "critic loss + grad", "representation + model loss + grad"} <= set(stages)
+    assert all(_pos(x["ms"]) for x in r["stages"])
