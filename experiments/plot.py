@@ -1,10 +1,12 @@
 """Learning curves to PNG: evaluation return vs environment steps, mean ± std over seeds.
 
     python -m experiments.plot runs/cheetah_run/ambs_official_seed* --out cheetah.png
+    python -m experiments.plot runs/cheetah_run/ambs_official_5seeds_20261213-170000 --out cheetah.png
     python -m experiments.plot runs/a* --label AMBS runs/d* --label DrQ --out cmp.png   (one group per --label)
     python -m experiments.plot RUN --metrics c,phi_r_norm,phi_d_norm --out c.png      (training metrics)
 
-Each positional argument is a run directory (holding eval.csv / train.csv). Runs are grouped: every
+Each positional argument is a run directory (holding eval.csv / train.csv) or a multi-seed group directory
+(`experiments.run --seeds`: all its seed<k> runs). Runs are grouped: every
 --label closes the group of the run directories given before it; with no --label, all runs are one group.
 """
 from __future__ import annotations
@@ -96,7 +98,10 @@ def main(argv=None) -> int:
     import matplotlib.pyplot as plt
 
     try:
-        groups = parse_groups(ordered)
+        from ambs_jax.training import expand_resume_dirs
+
+        # a multi-seed group directory (experiments.run --seeds) stands for its seed<k> run directories
+        groups = [(label, [str(d) for d in expand_resume_dirs(runs)]) for label, runs in parse_groups(ordered)]
         metrics = args.metrics.split(",") if args.metrics else None
         panels = metrics or ["eval_return_mean"]
         fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
@@ -104,7 +109,9 @@ def main(argv=None) -> int:
             for label, runs in groups:
                 csv_name = "train.csv" if metrics else "eval.csv"
                 x, m, s = mean_std(_curves(runs, csv_name, col))
-                name = label or (Path(runs[0]).name if len(runs) == 1 else f"{len(runs)} runs")
+                parents = {Path(r).parent for r in runs}
+                name = label or (Path(runs[0]).name if len(runs) == 1 else
+                                 parents.pop().name if len(parents) == 1 else "runs")  # one group dir: its name
                 name += f" (n={len(runs)})" if len(runs) > 1 else ""
                 ax.plot(x, m, label=name)
                 ax.fill_between(x, m - s, m + s, alpha=0.25)

@@ -82,6 +82,15 @@ def test_seed_k_of_a_multi_seed_run_matches_a_single_seed_run(runs):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-2, atol=5e-4)  # Adam: lr-sized steps
 
 
+def test_plot_takes_a_group_directory(runs, tmp_path, capsys):
+    from experiments import plot
+
+    _, _, multi = runs
+    out = tmp_path / "g.png"
+    assert plot.main([str(multi[0].parent), "--out", str(out)]) == 0
+    assert out.stat().st_size > 1000
+
+
 def test_seeds_are_independent(runs):
     cfg, _, multi = runs
     a, _ = restore(multi[0], cfg)

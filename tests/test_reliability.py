@@ -182,7 +182,8 @@ def test_sigterm_checkpoints_exits_cleanly_and_resumes(tmp_path, driver):
     assert rc == 0, out
     assert "received SIGTERM" in out and f"resume with --resume {d}" in out, out
     stopped_at = complete_steps(d)[-1]
-    assert stopped_at > 20  # a checkpoint written by the stop, mid-episode
+    # the stop's own checkpoint: mid-episode, or the periodic one at 20 if the signal landed right after it
+    assert stopped_at >= 20
     rows_at_stop = csv_env_steps(d / "train.csv")
     assert rows_at_stop and rows_at_stop[-1] <= 2 * stopped_at
 
