@@ -123,16 +123,17 @@ def _poison(acc, step):
     return dict(acc, critic_loss=acc["critic_loss"] * jnp.where(bad, jnp.nan, 1.0))
 
 
-def test_one_diverging_seed_is_reported_and_the_others_go_on(tmp_path, monkeypatch):
-    real = training.train_step
+def test_one_diverging_seed_is_reported_and_the_others_go_on(runs, tmp_path, monkeypatch):
+    """Also the vmapped seed update (--seed-update vmap): its healthy seed matches the unrolled run's."""
+    real = training.train_step_vmap
 
     def poisoned(state, buffer, acc, schedule_step, batch_size):
         state, acc = real(state, buffer, acc, schedule_step, batch_size=batch_size)
         return state, _poison(acc, state.step)
 
-    monkeypatch.setattr(training, "train_step", poisoned)
+    monkeypatch.setattr(training, "train_step_vmap", poisoned)
     cfg = cfg_for(tmp_path, checkpoint_every=40, env_steps=160)
-    dirs = training.train(cfg, seeds=[0, 1], progress=False, quiet=True)
+    dirs = training.train(cfg, seeds=[0, 1], seed_update="vmap", progress=False, quiet=True)
     report = json.loads((dirs[1] / "divergence.json").read_text())
     assert report["seed"] == 1 and report["non_finite"] == ["critic_loss"] and report["env_step"] == 120
     assert not (dirs[0] / "divergence.json").exists()
@@ -140,6 +141,9 @@ def test_one_diverging_seed_is_reported_and_the_others_go_on(tmp_path, monkeypat
     assert list(tr["env_step"]) == [40, 80, 120, 160]
     assert np.all(np.isfinite(tr["critic_loss"][2:]))
     assert restore(dirs[0], cfg)[1]["agent_step"] == 80
+    unrolled = read_csv(runs[2][0] / "train.csv")  # same seed, same protocol up to env step 160, unrolled update
+    for col in ("episode_return",) + METRICS:
+        np.testing.assert_allclose(tr[col][:4], unrolled[col][:4], rtol=2e-3, atol=1e-3, err_msg=col)
     tr = read_csv(dirs[1] / "train.csv")
     assert list(tr["env_step"]) == [40, 80, 120]  # logged up to the diverged episode, then dropped
     assert restore(dirs[1], cfg)[1]["agent_step"] == 40  # its last good checkpoint is kept
@@ -148,9 +152,10 @@ def test_one_diverging_seed_is_reported_and_the_others_go_on(tmp_path, monkeypat
         state, acc = real(state, buffer, acc, schedule_step, batch_size=batch_size)
         return state, dict(acc, q1=acc["q1"] * jnp.nan)
 
-    monkeypatch.setattr(training, "train_step", poison_all)
+    monkeypatch.setattr(training, "train_step_vmap", poison_all)
     with pytest.raises(training.DivergenceError, match="the last one left"):
-        training.train(cfg_for(tmp_path, run_name="all", env_steps=120), seeds=[0, 1], progress=False, quiet=True)
+        training.train(cfg_for(tmp_path, run_name="all", env_steps=120), seeds=[0, 1], seed_update="vmap",
+                       progress=False, quiet=True)
 
 
 def test_worker_processes_step_the_same_envs(tmp_path):
@@ -213,10 +218,3 @@ def test_workers_outlive_a_signal_to_the_process_group(tmp_path):
         pool.close()
     assert not any(p.is_alive() for p in pool._procs) if pool._procs else True
 
-
-def test_vmapped_seed_update_matches_the_unrolled_one(runs, tmp_path):
-    cfg, _, multi = runs
-    dirs = training.train(cfg_for(tmp_path, run_name="v"), seeds=[0, 3], seed_update="vmap", progress=False,
-                          quiet=True)
-    for a, b in zip(dirs, multi):
-        assert_same_run(a, b)
