@@ -2,7 +2,7 @@
 
     python -m experiments.run --task cheetah_run
     python -m experiments.run --task walker_walk --seed 1 --env-steps 100000 --loss-form paper
-    python -m experiments.run --task cheetah_run --seeds 5          (seeds 0-4 in one process, one vmapped update)
+    python -m experiments.run --task cheetah_run --seeds 5          (seeds 0-4 in one process, one update call)
     python -m experiments.run --resume runs/cheetah_run/ambs_official_seed0_20261213-170000
     python -m experiments.run --resume runs/cheetah_run/ambs_official_5seeds_20261213-170000   (all its seeds)
 
