@@ -44,15 +44,19 @@ class ResumeError(ValueError):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# jitted pieces of the loop. Everything on the device carries a leading SEED axis (one seed: length 1), and
-# each function is vmapped over it: N seeds cost one call, and seed k computes what a 1-seed run computes.
+# jitted pieces of the loop. Everything on the device carries a leading SEED axis (one seed: length 1); each
+# function covers all seeds in one call, and seed k computes what a 1-seed run computes.
 # ----------------------------------------------------------------------------------------------------------
 def _train_step(state, buffer, acc, schedule_step, batch_size: int):
     """One update of ONE seed on a fresh batch sampled from its device replay; metrics added to its sums."""
     batch = replay.sample(buffer, jax.random.fold_in(state.rng, SAMPLE_SALT), batch_size)
     state, m = learner._update(state, batch, schedule_step)
-    acc = {k: acc[k] + m[k] for k in m} | {"n_updates": acc["n_updates"] + 1}
-    return state, acc
+    return state, _accumulate(acc, m)
+
+
+def _accumulate(acc, m):
+    """The running sums `acc` plus one update's metrics `m`."""
+    return {k: acc[k] + m[k] for k in m} | {"n_updates": acc["n_updates"] + 1}
 
 
 def _train_step_seeds(states, buffers, accs, schedule_step, batch_size: int):
@@ -64,8 +68,7 @@ def _train_step_seeds(states, buffers, accs, schedule_step, batch_size: int):
     outs = []
     for k in range(n):
         state, m = learner._update(seed_slice(states, k), seed_slice(batches, k), schedule_step)
-        acc = seed_slice(accs, k)
-        outs.append((state, {key: acc[key] + m[key] for key in m} | {"n_updates": acc["n_updates"] + 1}))
+        outs.append((state, _accumulate(seed_slice(accs, k), m)))
     return stack([o[0] for o in outs]), stack([o[1] for o in outs])
 
 
@@ -130,8 +133,7 @@ def seed_abstract(tree, placement):
 
 class Placement:
     """Where the seed-stacked arrays live: all on the first device, or the seed axis sharded over `devices`
-    (a 1-D mesh; each device holds its seeds' TrainState and replay, the vmapped update runs without
-    communication). `stacked`: the sharding of seed-stacked arrays; `one`: that of one seed's arrays."""
+    (a 1-D mesh; each device holds its seeds' TrainState and replay and updates them without communication). `stacked`: the sharding of seed-stacked arrays; `one`: that of one seed's arrays."""
 
     def __init__(self, n_seeds: int, shard: bool | None = None):
         devices = jax.devices()
@@ -173,10 +175,9 @@ def metric_names(states, obs_shape, action_dim, batch_size=2) -> list[str]:
     return sorted(m)
 
 
-def zero_acc(names, n: int, placement=None):
+def zero_acc(names, n: int, placement):
     acc = {k: jnp.zeros((n,), jnp.float32) for k in names} | {"n_updates": jnp.zeros((n,), jnp.int32)}
-    # committed, like the update's outputs: one compilation
-    return jax.device_put(acc, placement.stacked if placement else jax.devices()[0])
+    return placement.put(acc)  # committed, like the update's outputs: one compilation
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -396,11 +397,12 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     """Train one agent per seed in one process; returns the run directory (one seed) or the list of them.
 
     `seeds`: e.g. [0, 1, 2, 3, 4] (default [cfg.seed]): the TrainStates and replay buffers are stacked on a
-    leading axis and every update is ONE vmapped call; each seed has its own envs (worker processes when
+    leading axis and every update is ONE jitted call; each seed has its own envs (worker processes when
     `env_workers`, default: several dm-control seeds), run directory, CSVs, TensorBoard, checkpoints and
     videos, exactly as a one-seed run writes them. With several local devices the seed axis is sharded over
     them (`shard_seeds`, default: when the seeds split evenly). `seed_update`: "unroll" (default: every seed
-    runs a one-seed run's kernels) or "vmap" (one batched graph; slower on GPU and CPU, see `train_step_vmap`). A seed whose metrics turn non-finite gets its
+    runs a one-seed run's kernels) or "vmap" (one batched graph; slower on GPU and CPU, see
+    `train_step_vmap`). A seed whose metrics turn non-finite gets its
     divergence.json and is dropped from logging and checkpoints; the others go on (DivergenceError once none is
     left). `resume`: a run directory, a multi-seed group directory, or a list of run directories (cfg must
     match them, except env_steps, which may be raised; the replay keeps its capacity). `stop_after`:
@@ -421,19 +423,27 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
         replay_capacity = caps.pop()
     else:
         cfgs = seed_configs(cfg, [cfg.seed] if seeds is None else seeds)
-        placement = Placement(len(cfgs), shard_seeds)  # refuses an uneven split before anything is written
-        dirs = make_run_dirs(cfgs)
     n = len(cfgs)
-    if resume is not None:
-        placement = Placement(n, shard_seeds)
+    placement = Placement(n, shard_seeds)  # refuses an uneven split before anything is written
+    if resume is None:
+        dirs = make_run_dirs(cfgs)
     step_fn = make_step_fn(placement, seed_update)
+    ckpts = [Checkpointer(d / "checkpoints") for d in dirs]
+    latest = [ck.latest_step() for ck in ckpts]
+    if resume is not None and len(set(latest)) > 1:  # refused before any env or state is built
+        for ck in ckpts:
+            ck.close()
+        raise ResumeError("the seeds' latest checkpoints are at different agent steps ("
+                          + ", ".join(f"{d}: {s}" for d, s in zip(dirs, latest)) + "): resume them one by one")
 
     try:
         pool = make_pool(cfgs, env_workers)
     except BaseException:
+        for ck in ckpts:
+            ck.close()
         if resume is None:  # a refused input (say a background source without frames) leaves no empty run dir
             for d in dirs:
-                _remove_empty_dirs(d, stop_at=Path(cfg.log_dir))
+                _remove_empty_dirs(d / "checkpoints", stop_at=Path(cfg.log_dir))
         raise
     ar, obs_shape, action_dim, max_episode = pool.spaces()
     frame_shape = obs_shape[:2] + (3,)
@@ -474,12 +484,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     loop = {"agent_step": 0, "episode": 0, "next_eval": cfg.eval_every if cfg.eval_every else NEVER,
             "next_checkpoint": cfg.checkpoint_every if cfg.checkpoint_every else NEVER,
             "mid_episode": False, "wall_time": 0.0}
-    ckpts = [Checkpointer(d / "checkpoints") for d in dirs]
-    latest = [ck.latest_step() for ck in ckpts]
-    if resume is not None and any(s is not None for s in latest):
-        if len(set(latest)) > 1:
-            raise ResumeError("the seeds' latest checkpoints are at different agent steps ("
-                              + ", ".join(f"{d}: {s}" for d, s in zip(dirs, latest)) + "): resume them one by one")
+    if resume is not None and latest[0] is not None:
         restored_all = True
         for k, ck in enumerate(ckpts):
             s_k, loop_k, r_k = ck.restore(seed_abstract(state, placement),
@@ -623,7 +628,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                 shared = {"env_step": env_step, "agent_step": loop["agent_step"], "episode": loop["episode"],
                           "fps": ep_steps * ar / max(dt, 1e-9), "env_ms": 1e3 * t_env / ep_steps,
                           "learner_ms": 1e3 * t_learn / ep_steps, "n_updates": n_done, "wall_time": loop["wall_time"]}
-                diverged = []
+                diverged = {}  # seed index -> its non-finite metric names
                 for k in np.flatnonzero(alive):
                     means = {name: float(v[k]) / n_done for name, v in m.items()} if n_done else {}
                     row = dict(shared, episode_return=ep_return[k], **means)
@@ -636,16 +641,15 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                                   "non_finite": bad, "metrics": {c: str(v) for c, v in means.items()},
                                   "last_checkpoint": ckpts[k].latest_step()}
                         (dirs[k] / "divergence.json").write_text(json.dumps(report, indent=2))
-                        diverged.append(k)
+                        diverged[k] = bad
                 totals["env_s"] += t_env
                 totals["learner_wait_s"] += t_learn
                 if n_done == ep_steps:  # a steady-state episode: one update per agent step, no catch-up
                     totals["steady_fps"].append(shared["fps"])
                     totals["steady_env_ms"].append(shared["env_ms"])
                     totals["steady_learner_ms"].append(shared["learner_ms"])
-                for k in diverged:
+                for k, bad in diverged.items():
                     alive[k] = False
-                    bad = json.loads((dirs[k] / "divergence.json").read_text())["non_finite"]
                     msg = (f"non-finite learner metrics {bad} in the episode ending at env step {env_step:,}; "
                            f"stopped without saving this state. Report: {dirs[k] / 'divergence.json'}; last good "
                            f"checkpoint: agent step {ckpts[k].latest_step()}")

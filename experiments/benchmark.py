@@ -253,21 +253,12 @@ def bench_update(state, batch_size: int, k: int, ns, key, flops_k1: float | None
     program_flops = xla_flops(compiled)
     flops = program_flops if k == 1 else flops_k1  # XLA does not reliably multiply a while loop's body by K
 
-    carry = {"state": state}
-
-    def calls(n):
-        s, m = carry["state"], None
-        for _ in range(n):
-            s, m = compiled(s, batch, *extra)
-        jax.block_until_ready((s, m))
-        carry["state"] = s
-        return m
-
+    calls, carry = _donating_calls(compiled, state, batch, *extra)
     metrics = calls(max(1, ns.warmup))  # at least one call: the first run allocates
     n_calls = max(1, math.ceil(ns.iters / k))
     med, times = _median_window(lambda: calls(n_calls), ns.windows)
     sec_per_update = med / (n_calls * k)
-    finite = bool(all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree_util.tree_leaves(metrics)))
+    finite = _finite(metrics)
     rec = {
         "batch_size": batch_size,
         "fused_k": k,
@@ -286,6 +277,26 @@ def bench_update(state, batch_size: int, k: int, ns, key, flops_k1: float | None
         "metrics_finite": finite,
     }
     return rec, carry["state"], flops
+
+
+def _donating_calls(compiled, state, *args):
+    """calls(n): n back-to-back calls of compiled(state, *args) -> (state, metrics), the donated state threaded
+    through (kept in `carry["state"]`), blocking at the end; returns the last metrics."""
+    carry = {"state": state}
+
+    def calls(n):
+        s, m = carry["state"], None
+        for _ in range(n):
+            s, m = compiled(s, *args)
+        jax.block_until_ready((s, m))
+        carry["state"] = s
+        return m
+
+    return calls, carry
+
+
+def _finite(tree) -> bool:
+    return bool(all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree_util.tree_leaves(tree)))
 
 
 def breakdown_stages(state, batch):
@@ -367,23 +378,13 @@ def bench_seeds(cfg, n: int, batch_size: int, ns, key, strategy: str = "vmap") -
     t0 = time.perf_counter()
     compiled = fn.lower(state, batch).compile()
     compile_s = time.perf_counter() - t0
-    carry = {"state": state}
-
-    def calls(c):
-        s, m = carry["state"], None
-        for _ in range(c):
-            s, m = compiled(s, batch)
-        jax.block_until_ready((s, m))
-        carry["state"] = s
-        return m
-
+    calls, _ = _donating_calls(compiled, state, batch)
     metrics = calls(max(1, ns.warmup))
     med, times = _median_window(lambda: calls(ns.iters), ns.windows)
     per_call = med / ns.iters
     return {"n_seeds": n, "strategy": strategy, "batch_size": batch_size, "compile_s": compile_s, "ms_per_call": 1e3 * per_call,
             "seed_updates_per_s": n / per_call, "ms_per_seed_update": 1e3 * per_call / n,
-            "metrics_finite": bool(all(np.all(np.isfinite(np.asarray(v)))
-                                       for v in jax.tree_util.tree_leaves(metrics)))}
+            "metrics_finite": _finite(metrics)}
 
 
 # ----------------------------------------------------------------------------------------------------------

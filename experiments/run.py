@@ -106,9 +106,7 @@ def parse_seeds(text: str) -> int | list[int]:
 
 
 def config_from_args(ns: dict, base=None):
-    from ambs_jax.config import RunConfig
-
-    from ambs_jax.config import agent_config
+    from ambs_jax.config import RunConfig, agent_config
 
     base = base or RunConfig()
     run_kw = {k: v for k, v in ns.items() if k not in LEARNER_FLAGS | SESSION_FLAGS | PRESET_FLAGS}
@@ -132,13 +130,9 @@ def main(argv=None) -> int:
     try:
         seeds = ns.get("seeds")
         resume = ns.get("resume")
-        if resume is not None:
-            dirs = training.expand_resume_dirs(resume)
-            saved = training.load_run_config(dirs[0])
-            cfg = config_from_args(ns, base=saved)
-            if len(dirs) == 1:
-                training.check_resume_config(saved, cfg)
-            resume = dirs[0] if len(dirs) == 1 else dirs
+        if resume is not None:  # the flags apply on top of the (first) run's config; train() checks every run
+            resume = training.expand_resume_dirs(resume)
+            cfg = config_from_args(ns, base=training.load_run_config(resume[0]))
         else:
             cfg = config_from_args(ns)
         if seeds is not None:

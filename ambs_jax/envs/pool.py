@@ -39,7 +39,7 @@ class Group:
         return np.stack([e.reset() for e in self.evals])
 
     def eval_step(self, actions, active):
-        """Step the active eval envs; inactive ones report their last observation again (reward 0, done)."""
+        """Step the active eval envs; inactive ones report no observation (None), reward 0 and done."""
         out = [e.step(a) if on else (None, 0.0, True) for e, a, on in zip(self.evals, actions, active)]
         return [o for o, _, _ in out], np.array([r for _, r, _ in out]), np.array([d for _, _, d in out])
 
