@@ -59,12 +59,16 @@ out = {
     "walker_walk_seed_phase_env_frames_per_s": float(walker["fps"][1]),
     "targets": {"cheetah_env_frames_per_s": 2000, "released_pytorch_env_frames_per_s": 70,
                 "multi_seed_speedup_5_seeds": 3.0},
-    "verdict": "cheetah_run end to end: ~300 env frames/s (4.3x the released code's ~70) against the 2,000 target: "
-               "missed by 6.7x. Bound: the update (7.99 ms at B=128, benchmark) + act, 10.7 ms per agent step; "
-               "the env is 1.9 ms and hidden behind it. 5 seeds vmapped: 45 frames/s per seed, 225 in all = "
-               "0.75x five sequential runs (target 3x): missed; the vmapped update costs 15.8 ms per seed "
-               "(grouped convolutions), so the default became the unrolled update (one-seed kernels per seed), "
-               "not yet measured on the GPU.",
+    "verdict": (
+        f"cheetah_run end to end: {one['env_frames_per_s']:.0f} env frames/s "
+        f"({one['env_frames_per_s'] / 70:.1f}x the released code's ~70) against the 2,000 target: missed by "
+        f"{2000 / one['env_frames_per_s']:.1f}x. Bound: the update ({b128['ms_per_update']:.2f} ms at B=128, "
+        f"benchmark) + act, {one['learner_wait_ms_per_agent_step']:.1f} ms per agent step; the env is "
+        f"{one['env_ms_per_agent_step']:.1f} ms and hidden behind it. 5 seeds vmapped: "
+        f"{five['env_frames_per_s']:.0f} frames/s per seed, {5 * five['env_frames_per_s']:.0f} in all = "
+        f"{5 * five['env_frames_per_s'] / one['env_frames_per_s']:.2f}x five sequential runs (target 3x): missed; "
+        f"the vmapped update costs {seeds5['ms_per_seed_update']:.1f} ms per seed (grouped convolutions), so the "
+        f"default became the unrolled update (one-seed kernels per seed), not yet measured on the GPU."),
 }
 OUT.with_suffix(".json").write_text(json.dumps(out, indent=2))
 
