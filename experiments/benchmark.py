@@ -106,6 +106,12 @@ def build_parser() -> argparse.ArgumentParser:
     a("--breakdown", action="store_true", help="also time the update's stages alone (augment, critic target, "
                                                 "critic grad, representation grad, actor grad) at the first "
                                                 "batch size: a per-stage profile")
+    a("--render-load", default="", help="comma-separated numbers of processes N (e.g. 1,5): also time the K = 1 "
+                                        "update at the first batch size while N processes step and render "
+                                        "dm-control cheetah_run (action repeat 4, one 84 x 84 frame per agent "
+                                        "step, as the training loop does) as fast as they can, and report their "
+                                        "agent steps/s: does the renderer slow the update on a shared GPU? "
+                                        "Default: skip")
     a("--seed", type=int, default=0, help="PRNG seed of the synthetic data and parameters")
     a("--out", default=None, help="JSON path (default results/benchmark_<device_kind>.json, device kind "
                                   "lowercased, spaces -> '_'; '_quick' is appended with --quick)")
@@ -130,6 +136,7 @@ def resolve(ns: argparse.Namespace) -> argparse.Namespace:
     ns.batch_sizes = _ints(ns.batch_sizes)
     ns.fused = sorted(set([1] + _ints(ns.fused)))
     ns.seeds = _ints(ns.seeds) if ns.seeds else []
+    ns.render_load = _ints(ns.render_load) if ns.render_load else []
     ns.seed_strategies = [x for x in ns.seed_strategies.split(",") if x]
     if not set(ns.seed_strategies) <= {"vmap", "map", "unroll"}:
         raise SystemExit(f"--seed-strategies: of vmap, map, unroll; got {ns.seed_strategies}")
@@ -388,6 +395,71 @@ def bench_seeds(cfg, n: int, batch_size: int, ns, key, strategy: str = "vmap") -
 
 
 # ----------------------------------------------------------------------------------------------------------
+# the update beside a renderer (the training loop's env shares the GPU host)
+# ----------------------------------------------------------------------------------------------------------
+_RENDER_LOOP = """
+import os, signal, sys, time
+import numpy as np
+from dm_control import suite
+stop = []
+signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+env = suite.load("cheetah", "run", task_kwargs={"random": int(sys.argv[1])})
+spec = env.action_spec()
+rng = np.random.default_rng(int(sys.argv[1]))
+env.reset()
+env.physics.render(84, 84, camera_id=0)
+print("ready", flush=True)
+n, t0 = 0, time.perf_counter()
+while not stop:
+    a = rng.uniform(spec.minimum, spec.maximum)
+    for _ in range(4):
+        ts = env.step(a)
+    env.physics.render(84, 84, camera_id=0)
+    if ts.last():
+        env.reset()
+    n += 1
+print(n / (time.perf_counter() - t0), flush=True)
+"""
+
+
+def bench_render_load(state, batch_size: int, n_procs: int, ns, key) -> tuple[dict, learner.TrainState]:
+    """The K = 1 update timed while n_procs processes step + render cheetah_run flat out (their GL backend is
+    MUJOCO_GL, EGL on the GPU machine, so they share the GPU with the update)."""
+    import subprocess
+
+    batch = synthetic(key, (batch_size,))
+    compiled = jax.jit(learner._update, donate_argnums=0).lower(state, batch).compile()
+    calls, carry = _donating_calls(compiled, state, batch)
+    calls(max(1, ns.warmup))
+    alone, _ = _median_window(lambda: calls(ns.iters), ns.windows)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    procs = [subprocess.Popen([sys.executable, "-c", _RENDER_LOOP, str(i)], stdout=subprocess.PIPE, text=True,
+                              env=env) for i in range(n_procs)]
+    try:
+        for p in procs:
+            line = p.stdout.readline().strip()
+            if line != "ready":
+                raise RuntimeError(f"a render-load process failed to start (exit {p.poll()}): is MUJOCO_GL set "
+                                   f"to a working backend (egl / osmesa)?")
+        time.sleep(1.0)
+        loaded, _ = _median_window(lambda: calls(ns.iters), ns.windows)
+    finally:
+        for p in procs:
+            p.terminate()
+        rates = []
+        for p in procs:
+            out, _ = p.communicate(timeout=60)
+            try:
+                rates.append(float(out.strip().splitlines()[-1]))
+            except (ValueError, IndexError):
+                rates.append(None)
+    rec = {"n_render_procs": n_procs, "batch_size": batch_size, "ms_per_update_alone": 1e3 * alone / ns.iters,
+           "ms_per_update_loaded": 1e3 * loaded / ns.iters, "render_proc_agent_steps_per_s": rates,
+           "mujoco_gl": os.environ.get("MUJOCO_GL")}
+    return rec, carry["state"]
+
+
+# ----------------------------------------------------------------------------------------------------------
 # the replay
 # ----------------------------------------------------------------------------------------------------------
 def _prefill(buf: replay.ReplayBuffer, key, n: int) -> replay.ReplayBuffer:
@@ -502,6 +574,9 @@ def table(result: dict) -> str:
     for r in result.get("seed_records") or []:
         lines.append(f"{r['n_seeds']:>2} seeds {r['strategy']}, B={r['batch_size']}: {r['ms_per_call']:.3f} ms/call, "
                      f"{r['seed_updates_per_s']:.0f} seed-updates/s ({r['ms_per_seed_update']:.3f} ms per seed)")
+    for r in result.get("render_load") or []:
+        lines.append(f"update B={r['batch_size']} beside {r['n_render_procs']} rendering processes: "
+                     f"{r['ms_per_update_loaded']:.3f} ms (alone {r['ms_per_update_alone']:.3f} ms)")
     rp = result.get("replay")
     if rp:
         lines.append(f"replay (capacity {rp['capacity']:,}, full): add {rp['add_ms']:.3f} ms (host inputs) / "
@@ -606,6 +681,17 @@ def main(argv: list[str] | None = None) -> int:
         stages = bench_breakdown(state, ns.batch_sizes[0], ns, jax.random.fold_in(k_data, 999))
         del state
 
+    render_records = []
+    if ns.render_load:
+        state = with_precision(learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state), ns.precision)
+        for n_procs in ns.render_load:
+            rec, state = bench_render_load(state, ns.batch_sizes[0], n_procs, ns, jax.random.fold_in(k_data, 555))
+            render_records.append(rec)
+            print(f"[benchmark] update B={rec['batch_size']} beside {n_procs} rendering processes: "
+                  f"{rec['ms_per_update_loaded']:.3f} ms (alone {rec['ms_per_update_alone']:.3f} ms); they ran "
+                  f"{rec['render_proc_agent_steps_per_s']} agent steps/s", flush=True)
+        del state
+
     seed_records = []
     for strategy in ns.seed_strategies if ns.seeds else []:
         for n in ns.seeds:
@@ -652,6 +738,7 @@ def main(argv: list[str] | None = None) -> int:
         "records": records,
         "seed_records": seed_records,
         "stages": stages,
+        "render_load": render_records,
         "replay": rep,
         "reference": reference,
     }
