@@ -15,6 +15,7 @@ AGENTS = ("ambs", "sac", "drq", "dbc", "dbc_drq")
 ABLATIONS = ("no_aug", "no_f", "no_c", "fixed_c", "dbc_weights")
 REPRESENTATIONS = ("ambs", "dbc", "none")
 C_MODES = ("learned", "fixed", "dbc")
+CONV_DTYPES = ("float32", "bfloat16")
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,9 @@ class LearnerConfig:
     # --- networks (SPEC §2) ---------------------------------------------------------------
     num_filters: int = 32
     num_conv_layers: int = 4
+    conv_dtype: str = "float32"
+    """compute dtype of the conv trunk (online and target): float32 (default; the released code's) | bfloat16
+    (params, the Dense+LN head, MLPs, losses and optimisers stay float32; results/README.md has its learning run)"""
     reward_dim: int = 50  # |phi_r|
     dynamics_dim: int = 50  # |phi_d|
     hidden_dim: int = 1024  # critic and actor MLP width
@@ -98,6 +102,8 @@ class LearnerConfig:
                               ("c_mode", C_MODES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r} is not one of {allowed}")
+        if self.conv_dtype not in CONV_DTYPES:
+            raise ValueError(f"conv_dtype={self.conv_dtype!r} is not one of {CONV_DTYPES}")
         for name in ("discount",):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:

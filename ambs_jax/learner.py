@@ -50,7 +50,7 @@ class Networks(NamedTuple):
 
 def make_networks(cfg: LearnerConfig, action_dim: int) -> Networks:
     return Networks(
-        trunk=ConvTrunk(cfg.num_filters, cfg.num_conv_layers),
+        trunk=ConvTrunk(cfg.num_filters, cfg.num_conv_layers, dtype=jnp.dtype(cfg.conv_dtype)),
         head=EmbeddingHead(cfg.embedding_dim, cfg.layer_norm_eps),
         critic=DoubleQ(cfg.hidden_dim),
         actor=ActorHead(

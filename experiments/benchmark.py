@@ -74,10 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     a("--loss-form", default="official", choices=list(LOSS_FORMS),
       help="'official' = the released code's maths (default), 'paper' = the printed equations")
     a("--precision", default="float32", choices=["float32", "bfloat16"],
-      help="compute dtype of the conv trunk. float32 (default) is what training uses. bfloat16 runs the "
-           "conv trunk (online and target) in bfloat16 with float32 params; the Dense+LN head, MLPs, losses "
-           "and optimisers stay float32. learner.make_networks has no dtype option, so this is done by a "
-           "benchmark-only TrainState subclass: experiments.run cannot train in bfloat16 yet")
+      help="compute dtype of the conv trunk (LearnerConfig.conv_dtype; experiments.run --conv-dtype). float32 "
+           "(default) is the released code's. bfloat16 runs the conv trunk (online and target) in bfloat16 "
+           "with float32 params; the Dense+LN head, MLPs, losses and optimisers stay float32")
     a("--batch-sizes", default=None, help=f"comma-separated batch sizes (default {FULL['batch_sizes']}; "
                                           f"--quick: {QUICK['batch_sizes']})")
     a("--fused", default="1", help="comma-separated K: updates fused per jitted call by lax.scan over K distinct "
@@ -153,24 +152,6 @@ def resolve(ns: argparse.Namespace) -> argparse.Namespace:
     elif ns.plot.lower() == "none":
         ns.plot = None
     return ns
-
-
-# ----------------------------------------------------------------------------------------------------------
-# precision: a TrainState whose conv trunk computes in bfloat16 (benchmark only)
-# ----------------------------------------------------------------------------------------------------------
-class _BF16TrainState(learner.TrainState):
-    """Same pytree as TrainState (float32 params); only `nets` differs: ConvTrunk(dtype=bfloat16)."""
-
-    @property
-    def nets(self) -> learner.Networks:
-        nets = learner.make_networks(self.cfg, self.action_dim)
-        return nets._replace(trunk=nets.trunk.clone(dtype=jnp.bfloat16))
-
-
-def with_precision(state: learner.TrainState, precision: str) -> learner.TrainState:
-    if precision == "float32":
-        return state
-    return _BF16TrainState(**{f.name: getattr(state, f.name) for f in dataclasses.fields(state)})
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -374,8 +355,7 @@ def _unrolled(states, batches):
 def bench_seeds(cfg, n: int, batch_size: int, ns, key, strategy: str = "vmap") -> dict:
     """ONE jitted call updating n independent agents: `vmap` over a leading seed axis of state and batch
     (convolutions with per-seed weights become grouped convolutions), or `unroll` (n copies in one program)."""
-    states = [with_precision(learner.create(cfg, OBS_SHAPE, ACTION_DIM, jax.random.fold_in(key, i)), ns.precision)
-              for i in range(n)]
+    states = [learner.create(cfg, OBS_SHAPE, ACTION_DIM, jax.random.fold_in(key, i)) for i in range(n)]
     state = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
     del states
     batch = synthetic(jax.random.fold_in(key, 10_000 + n), (n, batch_size))
@@ -656,7 +636,7 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else list(argv)
     ns = resolve(build_parser().parse_args(args))
     dev = jax.devices()[0]
-    kw = dict(loss_form=ns.loss_form, **(TINY_NET if ns.tiny_net else {}))
+    kw = dict(loss_form=ns.loss_form, conv_dtype=ns.precision, **(TINY_NET if ns.tiny_net else {}))
     cfg = (_config.agent_config(ns.agent, **kw) if hasattr(_config, "agent_config")
            else LearnerConfig(**kw).validate())
     k_state = jax.random.key(ns.seed)
@@ -665,7 +645,7 @@ def main(argv: list[str] | None = None) -> int:
 
     records = []
     for bs in ns.batch_sizes:
-        state = with_precision(learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state), ns.precision)
+        state = learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state)
         flops1 = None
         for k in ns.fused:
             rec, state, f = bench_update(state, bs, k, ns, jax.random.fold_in(k_data, 1000 * bs + k), flops1)
@@ -677,13 +657,13 @@ def main(argv: list[str] | None = None) -> int:
 
     stages = []
     if ns.breakdown:
-        state = with_precision(learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state), ns.precision)
+        state = learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state)
         stages = bench_breakdown(state, ns.batch_sizes[0], ns, jax.random.fold_in(k_data, 999))
         del state
 
     render_records = []
     if ns.render_load:
-        state = with_precision(learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state), ns.precision)
+        state = learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state)
         for n_procs in ns.render_load:
             rec, state = bench_render_load(state, ns.batch_sizes[0], n_procs, ns, jax.random.fold_in(k_data, 555))
             render_records.append(rec)

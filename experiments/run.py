@@ -54,6 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     a("--freeze-conv", dest="freeze_conv", action="store_true", help="keep the conv trunk fixed (with --init-encoder)")
     a("--loss-form", choices=["official", "paper"],
       help="'official' = the released code's maths (default), 'paper' = the printed equations")
+    a("--conv-dtype", choices=["float32", "bfloat16"],
+      help="compute dtype of the conv trunk (default float32, as the released code). bfloat16: a faster "
+           "update on GPUs; params, heads, losses and optimisers stay float32. results/README.md has its speed "
+           "and its learning run against float32")
     a("--batch-size", type=int, help=f"batch size (default {d.batch_size})")
     a("--capacity", type=int, help=f"replay capacity in transitions (default {d.capacity:,}; capped at the run's "
                                    "agent steps)")
@@ -87,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-LEARNER_FLAGS = {"loss_form", "freeze_conv"}
+LEARNER_FLAGS = {"loss_form", "freeze_conv", "conv_dtype"}
 PRESET_FLAGS = {"agent", "ablation"}
 SESSION_FLAGS = {"resume", "progress", "stop_after", "seeds", "env_workers", "shard_seeds", "seed_update"}
 

@@ -172,3 +172,28 @@ def test_update_many_matches_sequential_updates():
     chex.assert_shape(ms["critic_loss"], (3,))
     chex.assert_trees_all_close(host(s.encoder), host(s2.encoder), rtol=1e-3, atol=1e-5)  # float reassociation
     np.testing.assert_allclose(ms["critic_loss"][-1], m["critic_loss"], rtol=1e-4)
+
+
+def test_bfloat16_conv_trunk_keeps_float32_params_and_tracks_float32():
+    """conv_dtype='bfloat16': the trunk computes in bf16 but params, features, metrics stay float32, close to the
+    float32 trunk's; an update runs, is finite and moves the params."""
+    cfg32, cfg16 = tiny_config(), tiny_config(conv_dtype="bfloat16")
+    s32 = learner.create(cfg32, OBS, A, jax.random.PRNGKey(3))
+    s16 = learner.create(cfg16, OBS, A, jax.random.PRNGKey(3))
+    assert leaves_equal(s32.encoder, s16.encoder)  # the dtype changes compute only, not the init
+    batch = synthetic_batch(4, OBS, A, seed=5)
+    f32, h32 = losses.encode(s32.nets, s32.encoder, batch.obs)
+    f16, h16 = losses.encode(s16.nets, s16.encoder, batch.obs)
+    chex.assert_type(f16, jnp.float32)
+    chex.assert_equal_shape([f16, f32])
+    chex.assert_type(h16, jnp.float32)
+    np.testing.assert_allclose(np.asarray(f16), np.asarray(f32), rtol=0.05, atol=0.02)
+    np.testing.assert_allclose(np.asarray(h16), np.asarray(h32), rtol=0.05, atol=0.05)
+    enc0 = host(s16.encoder)
+    s1, m = learner.update(s16, batch)  # donates s16
+    for leaf in jax.tree_util.tree_leaves((s1.encoder, s1.critic, s1.actor, s1.model)):
+        chex.assert_type(leaf, jnp.float32)
+    assert all(np.isfinite(v) for v in host(m).values())
+    assert not leaves_equal(host(s1.encoder), enc0)
+    with pytest.raises(ValueError, match="conv_dtype"):
+        tiny_config(conv_dtype="float16").validate()
