@@ -106,9 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                 "critic grad, representation grad, actor grad) at the first "
                                                 "batch size: a per-stage profile")
     a("--render-load", default="", help="comma-separated numbers of processes N (e.g. 1,5): also time the K = 1 "
-                                        "update at the first batch size while N processes step and render "
-                                        "dm-control cheetah_run (action repeat 4, one 84 x 84 frame per agent "
-                                        "step, as the training loop does) as fast as they can, and report their "
+                                        "update at the first batch size while N processes step the training "
+                                        "loop's cheetah_run env (ambs_jax.envs.make_env: action repeat 4, one "
+                                        "84 x 84 frame per agent step) as fast as they can, and report their "
                                         "agent steps/s: does the renderer slow the update on a shared GPU? "
                                         "Default: skip")
     a("--seed", type=int, default=0, help="PRNG seed of the synthetic data and parameters")
@@ -378,24 +378,19 @@ def bench_seeds(cfg, n: int, batch_size: int, ns, key, strategy: str = "vmap") -
 # the update beside a renderer (the training loop's env shares the GPU host)
 # ----------------------------------------------------------------------------------------------------------
 _RENDER_LOOP = """
-import os, signal, sys, time
+import signal, sys, time
 import numpy as np
-from dm_control import suite
+from ambs_jax.envs import make_env
 stop = []
 signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
-env = suite.load("cheetah", "run", task_kwargs={"random": int(sys.argv[1])})
-spec = env.action_spec()
+env = make_env("cheetah_run", int(sys.argv[1]))  # the training loop's env: action repeat 4, mujoco.Renderer
 rng = np.random.default_rng(int(sys.argv[1]))
 env.reset()
-env.physics.render(84, 84, camera_id=0)
 print("ready", flush=True)
 n, t0 = 0, time.perf_counter()
 while not stop:
-    a = rng.uniform(spec.minimum, spec.maximum)
-    for _ in range(4):
-        ts = env.step(a)
-    env.physics.render(84, 84, camera_id=0)
-    if ts.last():
+    _, _, done = env.step(rng.uniform(-1.0, 1.0, env.action_dim).astype(np.float32))[:3]
+    if done:
         env.reset()
     n += 1
 print(n / (time.perf_counter() - t0), flush=True)

@@ -7,7 +7,8 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader; date -u
 echo "mesa: $(ls /usr/lib/x86_64-linux-gnu 2>/dev/null | grep -i -E 'osmesa|swrast|mesa' | tr '\n' ' ')"
 for p in float32 bfloat16; do
-  timeout 90 python -m experiments.benchmark --batch-sizes 128 --precision $p --replay-capacity 0 --windows 5 \
-    --out "$OUT/benchmark_$p.json" --plot none 2>&1 | grep "B=128 K=1"
+  rl=""; [ $p = float32 ] && rl="--render-load 1,5"
+  timeout 130 python -m experiments.benchmark --batch-sizes 128 --precision $p $rl --replay-capacity 0 --windows 5 \
+    --out "$OUT/benchmark_$p.json" --plot none 2>&1 | grep -E "B=128 K=1|rendering"
 done
 bash results/scripts/gpu_learn.sh cartpole_swingup 3 100000 "${1:-440}" --conv-dtype bfloat16
