@@ -61,6 +61,15 @@ def parse_groups(argv_runs_labels):
     return groups
 
 
+def parse_reference(text: str) -> tuple[float, str | None]:
+    """'759' -> (759.0, None); '759:DrQ 100K' -> (759.0, 'DrQ 100K')."""
+    value, _, label = text.partition(":")
+    try:
+        return float(value), (label or None)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected VALUE or VALUE:LABEL, e.g. 759:DrQ") from None
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -71,8 +80,9 @@ def main(argv=None) -> int:
                    help="comma-separated train.csv columns to plot instead of the evaluation return, e.g. "
                         "c,phi_r_norm,phi_d_norm")
     p.add_argument("--title", default=None)
-    p.add_argument("--reference", type=float, action="append", default=[],
-                   help="a horizontal reference line (e.g. a published score); repeatable")
+    p.add_argument("--reference", type=parse_reference, action="append", default=[], metavar="VALUE[:LABEL]",
+                   help="a horizontal reference line (e.g. a published score), labelled in the legend when "
+                        "LABEL is given ('759:DrQ 100K'); repeatable")
     # keep the order of runs and labels as typed
     ordered = []
     args_list = list(sys.argv[1:] if argv is None else argv)
@@ -115,8 +125,9 @@ def main(argv=None) -> int:
                 name += f" (n={len(runs)})" if len(runs) > 1 else ""
                 ax.plot(x, m, label=name)
                 ax.fill_between(x, m - s, m + s, alpha=0.25)
-            for ref in args.reference:
-                ax.axhline(ref, ls="--", c="grey", lw=1)
+            if not metrics:
+                for (value, ref_label), ls in zip(args.reference, ("--", ":", "-.") * 10):
+                    ax.axhline(value, ls=ls, c="grey", lw=1, label=ref_label)
             ax.set_xlabel("environment steps")
             ax.set_ylabel("evaluation return" if col == "eval_return_mean" else col)
             ax.grid(alpha=0.3)

@@ -126,8 +126,10 @@ def test_cli_help_documents_flags(capsys):
 def test_plot_makes_png(finished_run, tmp_path):
     _, d = finished_run
     out = tmp_path / "c.png"
-    assert plot.main([str(d), str(d), "--label", "twice", "--out", str(out)]) == 0
+    assert plot.main([str(d), str(d), "--label", "twice", "--reference", "10:DrQ", "--reference", "5",
+                      "--out", str(out)]) == 0
     assert out.stat().st_size > 5000
+    assert plot.parse_reference("759:DrQ 100K") == (759.0, "DrQ 100K") and plot.parse_reference("5") == (5.0, None)
     assert plot.main([str(d), "--metrics", "c,phi_d_norm", "--out", str(tmp_path / "m.png")]) == 0
     assert plot.main([str(tmp_path / "none"), "--out", str(tmp_path / "x.png")]) == 2
 
