@@ -54,10 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     a("--freeze-conv", dest="freeze_conv", action="store_true", help="keep the conv trunk fixed (with --init-encoder)")
     a("--loss-form", choices=["official", "paper"],
       help="'official' = the released code's maths (default), 'paper' = the printed equations")
-    a("--conv-dtype", choices=["float32", "bfloat16"],
-      help="compute dtype of the conv trunk (default float32, as the released code). bfloat16: a faster "
-           "update on GPUs; params, heads, losses and optimisers stay float32. results/README.md has its speed "
-           "and its learning run against float32")
+    # not offered in --help until a learning run shows bf16 learns as float32 does (issue 6); the device scripts
+    # use it for that run
+    a("--conv-dtype", choices=["float32", "bfloat16"], help=argparse.SUPPRESS)
     a("--batch-size", type=int, help=f"batch size (default {d.batch_size})")
     a("--capacity", type=int, help=f"replay capacity in transitions (default {d.capacity:,}; capped at the run's "
                                    "agent steps)")
@@ -142,6 +141,9 @@ def main(argv=None) -> int:
         if seeds is not None:
             seeds = list(range(cfg.seed, cfg.seed + seeds)) if isinstance(seeds, int) else seeds
         cfg.validate()
+        if cfg.learner.conv_dtype != "float32":
+            print(f"[run] warning: --conv-dtype {cfg.learner.conv_dtype} is experimental: no committed learning run "
+                  f"shows yet that it learns as float32 does (results/README.md)", file=sys.stderr, flush=True)
         tri = {"auto": None, "on": True, "off": False}
         training.train(cfg, resume=resume, progress=ns.get("progress", True), stop_after=ns.get("stop_after"),
                        seeds=seeds, env_workers=tri[ns.get("env_workers", "auto")],
