@@ -1,0 +1,268 @@
+"""MJX physics for the paper's dm-control tasks: N worlds stepped in one jitted call (issue 11, first part).
+
+The models are dm-control's own XML (``<domain>.get_model_and_assets()``), loaded into MuJoCo and put on the
+device with ``mjx.put_model`` (MJX's JAX implementation). MJX cannot simulate with the energy flag that
+dm-control's XML enables for its own diagnostics, so it is cleared: energy is never an input to the dynamics.
+Reset distributions, rewards (dm-control's ``tolerance`` shapes, `tolerance` below) and the 1,000-step time limit
+are written here in JAX from dm-control's task definitions.
+
+One environment step is dm-control's "legacy" step: ``mj_step`` followed by the position and velocity stages at
+the new state, so the reward reads the state it lands in, as ``physics.step()`` leaves it. An agent step repeats
+the action ``action_repeat`` times and sums the rewards (as `ambs_jax.envs.dmc.DMCEnv`).
+
+Everything is a pure function of an immutable `EnvState`; batch worlds with ``jax.vmap``:
+
+    env = MJXEnv("cheetah_run")
+    states = jax.vmap(env.reset)(jax.random.split(key, 4096))
+    states, reward, done = jax.jit(jax.vmap(env.step))(states, actions)        # (4096,) each
+    states = jax.jit(jax.vmap(env.auto_reset))(states, done, keys)             # finished worlds start over
+
+Pixels are not here yet: they come from MJX's ray tracer (``mjx.create_render_context`` / ``render``), which
+needs the Warp package (issue 11's next part). Tasks so far: cartpole_swingup, cheetah_run.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ambs_jax.envs.dmc import ACTION_REPEAT, DEFAULT_ACTION_REPEAT, SUITE_EPISODE_SIM_STEPS
+
+SIGMOIDS = ("gaussian", "hyperbolic", "long_tail", "reciprocal", "cosine", "linear", "quadratic", "tanh_squared")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# dm-control's reward shapes, in JAX
+# ----------------------------------------------------------------------------------------------------------
+def _sigmoid(x, value_at_1: float, sigmoid: str):
+    """1 at x = 0, `value_at_1` at |x| = 1, decreasing in |x| (the shapes of dm_control.utils.rewards)."""
+    if sigmoid in ("cosine", "linear", "quadratic"):
+        if not 0.0 <= value_at_1 < 1.0:
+            raise ValueError(f"value_at_margin must lie in [0, 1) for the {sigmoid} shape, got {value_at_1}")
+    elif sigmoid in SIGMOIDS:
+        if not 0.0 < value_at_1 < 1.0:
+            raise ValueError(f"value_at_margin must lie in (0, 1) for the {sigmoid} shape, got {value_at_1}")
+    else:
+        raise ValueError(f"unknown sigmoid {sigmoid!r}; one of {', '.join(SIGMOIDS)}")
+    if sigmoid == "gaussian":
+        s = math.sqrt(-2.0 * math.log(value_at_1))
+        return jnp.exp(-0.5 * (x * s) ** 2)
+    if sigmoid == "hyperbolic":
+        return 1.0 / jnp.cosh(x * math.acosh(1.0 / value_at_1))
+    if sigmoid == "long_tail":
+        return 1.0 / ((x * math.sqrt(1.0 / value_at_1 - 1.0)) ** 2 + 1.0)
+    if sigmoid == "reciprocal":
+        return 1.0 / (jnp.abs(x) * (1.0 / value_at_1 - 1.0) + 1.0)
+    if sigmoid == "tanh_squared":
+        return 1.0 - jnp.tanh(x * math.atanh(math.sqrt(1.0 - value_at_1))) ** 2
+    if sigmoid == "cosine":
+        u = x * (math.acos(2.0 * value_at_1 - 1.0) / math.pi)
+        return jnp.where(jnp.abs(u) < 1.0, (1.0 + jnp.cos(math.pi * u)) / 2.0, 0.0)
+    if sigmoid == "linear":
+        u = x * (1.0 - value_at_1)
+        return jnp.where(jnp.abs(u) < 1.0, 1.0 - u, 0.0)
+    u = x * math.sqrt(1.0 - value_at_1)  # quadratic
+    return jnp.where(jnp.abs(u) < 1.0, 1.0 - u ** 2, 0.0)
+
+
+def tolerance(x, bounds=(0.0, 0.0), margin: float = 0.0, sigmoid: str = "gaussian", value_at_margin: float = 0.1):
+    """1 inside [lower, upper]; outside, `sigmoid` of the distance to the nearer bound in units of `margin`
+    (0 outside when margin = 0). dm_control.utils.rewards.tolerance's definition, as a jnp function."""
+    lower, upper = bounds
+    if lower > upper:
+        raise ValueError(f"bounds must be (lower, upper) with lower <= upper, got {bounds}")
+    if margin < 0:
+        raise ValueError(f"margin must be >= 0, got {margin}")
+    x = jnp.asarray(x)
+    inside = (lower <= x) & (x <= upper)
+    if margin == 0:
+        return jnp.where(inside, 1.0, 0.0).astype(x.dtype)
+    d = jnp.where(x < lower, lower - x, x - upper) / margin
+    return jnp.where(inside, 1.0, _sigmoid(d, value_at_margin, sigmoid)).astype(x.dtype)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the tasks
+# ----------------------------------------------------------------------------------------------------------
+def _kinematics(m, d):
+    """The position and velocity stages a dm-control reward may read (xpos / xmat, subtree velocities)."""
+    from mujoco import mjx
+
+    d = mjx.kinematics(m, d)
+    d = mjx.com_pos(m, d)
+    d = mjx.com_vel(m, d)
+    return mjx.subtree_vel(m, d)
+
+
+def _cartpole_reset(env: "MJXEnv", d, key):
+    """Cart at 0.01 N(0, 1), pole hanging down at pi + 0.01 N(0, 1), velocities 0.01 N(0, 1) (swing-up)."""
+    k1, k2 = jax.random.split(key)
+    qpos = jnp.array([0.0, math.pi], d.qpos.dtype) + 0.01 * jax.random.normal(k1, (2,), d.qpos.dtype)
+    qvel = 0.01 * jax.random.normal(k2, (env.mj_model.nv,), d.qvel.dtype)
+    return d.replace(qpos=qpos, qvel=qvel)
+
+
+def _cartpole_reward(env: "MJXEnv", d):
+    """The smooth swing-up reward: upright * centred * small control * small angular velocity."""
+    upright = (d.xmat[2, 2, 2] + 1.0) / 2.0  # the pole's zz: cosine of its angle from vertical
+    centred = (1.0 + tolerance(d.qpos[0], margin=2.0)) / 2.0
+    small_control = (4.0 + tolerance(d.ctrl[0], margin=1.0, value_at_margin=0.0, sigmoid="quadratic")) / 5.0
+    small_velocity = (1.0 + tolerance(d.qvel[1], margin=5.0)) / 2.0
+    return upright * small_control * small_velocity * centred
+
+
+CHEETAH_RUN_SPEED = 10.0
+
+
+CHEETAH_SETTLE_STEPS = 200
+
+
+def _cheetah_reset(env: "MJXEnv", d, key):
+    """Limited joints uniform in their ranges, then 200 passive simulator steps to settle; time back to 0."""
+    lo, hi = env.joint_ranges
+    u = jax.random.uniform(key, (len(env.limited_joints),), d.qpos.dtype)
+    return cheetah_settle(env, d, lo + (hi - lo) * u)
+
+
+def _legacy_step2(m, d):
+    """MuJoCo's mj_step2 (actuation, acceleration, constraint solve, Euler) on whatever position / velocity
+    stage `d` holds, possibly stale: what dm-control's legacy `physics.step()` starts with."""
+    from mujoco import mjx
+
+    d = mjx.fwd_actuation(m, d)
+    d = mjx.fwd_acceleration(m, d)
+    d = mjx.solve(m, d)
+    return mjx.euler(m, d)
+
+
+def cheetah_settle(env: "MJXEnv", d, joint_sample):
+    """dm-control's Cheetah.initialize_episode from a sample of the limited joints, faithfully: its reset()
+    ran mj_forward at qpos0, the task then writes the joints and calls physics.step(nstep=200), whose legacy
+    step begins with mj_step2 on the stage computed at qpos0 (stale: mass matrix, contacts) before 199 ordinary
+    steps; time is set back to 0. (Settling from a fresh mj_forward instead lands up to 7e-3 away in qpos.)"""
+    from mujoco import mjx
+
+    if env.mj_model.opt.integrator != 0:
+        raise NotImplementedError("the legacy first step is emulated for the Euler integrator only")
+    m = env.model
+    d = mjx.forward(m, d.replace(ctrl=jnp.zeros_like(d.ctrl)))  # Physics.reset(): forward, no actuation
+    d = d.replace(qpos=d.qpos.at[np.asarray(env.limited_joints, np.int32)].set(joint_sample.astype(d.qpos.dtype)))
+    d = _legacy_step2(m, d)
+    d = jax.lax.fori_loop(0, CHEETAH_SETTLE_STEPS - 1, lambda _, x: mjx.step(m, x), d)
+    return d.replace(time=jnp.zeros_like(d.time))
+
+
+def _cheetah_reward(env: "MJXEnv", d):
+    """tolerance(forward speed of the torso subtree, (10, inf), margin 10, linear, 0 at the margin)."""
+    impl = getattr(d, "_impl", None)  # newer MJX keeps the JAX backend's extra fields there
+    linvel = impl.subtree_linvel if impl is not None and hasattr(impl, "subtree_linvel") else d.subtree_linvel
+    speed = linvel[env.torso_body, 0]
+    return tolerance(speed, bounds=(CHEETAH_RUN_SPEED, float("inf")), margin=CHEETAH_RUN_SPEED,
+                     value_at_margin=0.0, sigmoid="linear")
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskDef:
+    domain: str
+    reset: Callable  # (env, data at qpos0 / qvel 0, key) -> data
+    reward: Callable  # (env, data after a legacy step) -> scalar
+    model_kwargs: dict = dataclasses.field(default_factory=dict)
+
+
+TASKS = {
+    "cartpole_swingup": TaskDef("cartpole", _cartpole_reset, _cartpole_reward, {"num_poles": 1}),
+    "cheetah_run": TaskDef("cheetah", _cheetah_reset, _cheetah_reward),
+}
+
+
+def load_model(task: str):
+    """dm-control's MjModel of `task`, energy flag cleared (MJX refuses it; it never enters the dynamics)."""
+    import importlib
+
+    import mujoco
+
+    if task not in TASKS:
+        raise ValueError(f"the mjx backend has no task {task!r} yet; it has {', '.join(sorted(TASKS))}")
+    module = importlib.import_module(f"dm_control.suite.{TASKS[task].domain}")
+    xml, assets = module.get_model_and_assets(**TASKS[task].model_kwargs)
+    model = mujoco.MjModel.from_xml_string(xml.decode() if isinstance(xml, bytes) else xml, assets)
+    model.opt.enableflags &= ~int(mujoco.mjtEnableBit.mjENBL_ENERGY)
+    return model
+
+
+class EnvState(struct.PyTreeNode):
+    """One world: its MJX data (position / velocity stages current) and simulator steps into the episode."""
+
+    data: object
+    t: jax.Array  # int32
+
+
+class MJXEnv:
+    """N-world-ready MJX version of a dm-control task (pure `reset` / `step` / `auto_reset`; vmap for N)."""
+
+    def __init__(self, task: str, action_repeat: int | None = None):
+        from mujoco import mjx
+
+        self.task = task
+        self.mj_model = load_model(task)  # refuses tasks without a definition here
+        self.taskdef = TASKS[task]
+        self.model = mjx.put_model(self.mj_model)
+        self.action_repeat = int(action_repeat or ACTION_REPEAT.get(task, DEFAULT_ACTION_REPEAT))
+        if self.action_repeat < 1:
+            raise ValueError(f"action_repeat must be >= 1, got {action_repeat}")
+        self.episode_sim_steps = SUITE_EPISODE_SIM_STEPS
+        self.episode_agent_steps = math.ceil(self.episode_sim_steps / self.action_repeat)
+        self.action_dim = int(self.mj_model.nu)
+        mm = self.mj_model
+        # qpos indices of the limited joints (dm-control's cheetah reset assumes one dof per joint)
+        self.limited_joints = tuple(int(mm.jnt_qposadr[j]) for j in range(mm.njnt) if mm.jnt_limited[j])
+        lim = [j for j in range(mm.njnt) if mm.jnt_limited[j]]
+        self.joint_ranges = (jnp.asarray(mm.jnt_range[lim, 0], jnp.float32),
+                             jnp.asarray(mm.jnt_range[lim, 1], jnp.float32))
+        import mujoco
+
+        self.torso_body = max(0, mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_BODY, "torso"))
+
+    # -- pure functions ------------------------------------------------------------------------------------
+    def reset(self, key) -> EnvState:
+        """A fresh episode from the task's reset distribution (dm-control: mj_resetData, the task's
+        initialize_episode, then mj_forward)."""
+        from mujoco import mjx
+
+        d = mjx.make_data(self.model)
+        d = self.taskdef.reset(self, d, key)
+        return EnvState(data=mjx.forward(self.model, d), t=jnp.zeros((), jnp.int32))
+
+    def sim_step(self, d, action):
+        """One legacy dm-control step: mj_step with ctrl = action, then the position / velocity stages."""
+        from mujoco import mjx
+
+        d = mjx.step(self.model, d.replace(ctrl=action.astype(d.ctrl.dtype)))
+        return _kinematics(self.model, d)
+
+    def step(self, state: EnvState, action) -> tuple[EnvState, jax.Array, jax.Array]:
+        """One agent step: `action_repeat` simulator steps (stopping at the time limit), rewards summed.
+        Returns (state, reward, done); done = the 1,000-step time limit (no early termination in these tasks)."""
+        action = jnp.clip(action, -1.0, 1.0)
+
+        def body(carry, _):
+            d, t, total = carry
+            live = t < self.episode_sim_steps
+            d_new = self.sim_step(d, action)
+            d = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), d_new, d)
+            total = total + jnp.where(live, self.taskdef.reward(self, d_new), 0.0)
+            return (d, t + live.astype(jnp.int32), total), None
+
+        (d, t, reward), _ = jax.lax.scan(body, (state.data, state.t, jnp.zeros((), jnp.float32)), None,
+                                         length=self.action_repeat)
+        return EnvState(data=d, t=t), reward, t >= self.episode_sim_steps
+
+    def auto_reset(self, state: EnvState, done, key) -> EnvState:
+        """`state` where not done, else a fresh episode drawn with `key`."""
+        fresh = self.reset(key)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, state)

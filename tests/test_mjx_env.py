@@ -1,0 +1,145 @@
+"""The MJX physics backend (issue 11, first part) against dm-control: reward shapes, rollouts, resets, batching.
+
+Horizons: MJX simulates in float32 and MuJoCo in float64, so trajectories drift apart slowly (cartpole: 4e-4 in
+qpos after 100 agent steps = 800 simulator steps; cheetah 3e-4 after 250); the parity tests stop where float32
+rounding alone stays inside the tolerances (qpos 1e-4, rewards 1e-5 per agent step).
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ambs_jax.envs import ensure_gl_backend, mjx_env
+
+HORIZON = {"cartpole_swingup": 25, "cheetah_run": 50}  # agent steps compared
+N_WORLDS = 256
+
+
+class Jitted:
+    """An env and its jitted functions, compiled once for all tests (MJX programs take ~10 s each on CPU)."""
+
+    def __init__(self, task):
+        self.env = env = mjx_env.MJXEnv(task)
+        self.step = jax.jit(env.step)
+        self.vreset = jax.jit(jax.vmap(env.reset))
+        self.vstep = jax.jit(jax.vmap(env.step))
+        self.vauto = jax.jit(jax.vmap(env.auto_reset))
+
+
+@pytest.fixture(scope="module")
+def envs():
+    return {t: Jitted(t) for t in HORIZON}
+
+
+def test_tolerance_matches_dm_control():
+    from dm_control.utils import rewards
+
+    x = np.concatenate([np.linspace(-6, 6, 241), [-1.0, 1.0, 2.0, 0.0]])
+    cases = [dict(), dict(margin=2.0), dict(bounds=(-1.0, 0.5), margin=1.5, sigmoid="linear", value_at_margin=0.0),
+             dict(bounds=(10.0, float("inf")), margin=10.0, sigmoid="linear", value_at_margin=0.0)]
+    cases += [dict(bounds=(-0.5, 0.5), margin=3.0, sigmoid=s, value_at_margin=0.2) for s in mjx_env.SIGMOIDS]
+    cases += [dict(margin=1.0, sigmoid="quadratic", value_at_margin=0.0)]
+    for kw in cases:
+        ref = rewards.tolerance(x.astype(np.float64), **kw)
+        got = mjx_env.tolerance(jnp.asarray(x, jnp.float32), **kw)
+        assert got.dtype == jnp.float32 and got.shape == x.shape
+        np.testing.assert_allclose(np.asarray(got), ref, atol=2e-6, err_msg=str(kw))
+    with pytest.raises(ValueError, match="sigmoid"):
+        mjx_env.tolerance(jnp.zeros(3), margin=1.0, sigmoid="logistic")
+    with pytest.raises(ValueError, match="value_at_margin"):
+        mjx_env.tolerance(jnp.zeros(3), margin=1.0, sigmoid="gaussian", value_at_margin=0.0)
+
+
+def test_unknown_task_is_refused():
+    with pytest.raises(ValueError, match="no task 'hopper_hop'.*cartpole_swingup"):
+        mjx_env.MJXEnv("hopper_hop")
+
+
+@pytest.mark.parametrize("task", list(HORIZON))
+def test_random_action_rollout_matches_dm_control(task, envs):
+    """From dm-control's own reset state, the same random actions: qpos within 1e-4, summed rewards within 1e-5."""
+    from dm_control import suite
+    from mujoco import mjx
+
+    ensure_gl_backend()
+    env, step = envs[task].env, envs[task].step
+    domain, name = task.split("_", 1)
+    dm = suite.load(domain, name, task_kwargs={"random": 3})
+    dm.reset()
+    state = mjx_env.EnvState(data=mjx_env._kinematics(env.model, mjx.put_data(env.mj_model, dm.physics.data.ptr)),
+                             t=jnp.int32(0))
+    rng = np.random.default_rng(0)
+    for i in range(HORIZON[task]):
+        a = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
+        r_dm = sum(dm.step(a).reward for _ in range(env.action_repeat))
+        state, r, done = step(state, jnp.asarray(a))
+        assert r.dtype == jnp.float32 and r.shape == () and not bool(done)
+        np.testing.assert_allclose(np.asarray(state.data.qpos), dm.physics.data.qpos, atol=1e-4, err_msg=f"step {i}")
+        assert abs(float(r) - r_dm) < 1e-5, (i, float(r), r_dm)
+    assert int(state.t) == HORIZON[task] * env.action_repeat
+
+
+def test_time_limit_stops_at_1000_simulator_steps(envs):
+    j = envs["cartpole_swingup"]  # action repeat 8: 1000 = 125 * 8
+    env, step = j.env, j.step
+    states = j.vreset(jax.random.split(jax.random.key(0), N_WORLDS))
+    state = jax.tree_util.tree_map(lambda x: x[0], states)
+    near = state.replace(t=jnp.int32(1000 - 8))
+    s1, _, done = step(near, jnp.zeros(1))
+    assert bool(done) and int(s1.t) == 1000
+    # a repeat that would cross the limit stops at it: 3 live simulator steps, and the data stops moving
+    s2, r2, done2 = step(state.replace(t=jnp.int32(997)), jnp.ones(1))
+    s3, _, _ = step(s2, jnp.ones(1))
+    assert bool(done2) and int(s2.t) == 1000 and int(s3.t) == 1000
+    np.testing.assert_array_equal(np.asarray(s3.data.qpos), np.asarray(s2.data.qpos))
+    assert env.episode_agent_steps == 125
+
+
+def test_cartpole_reset_distribution(envs):
+    states = envs["cartpole_swingup"].vreset(jax.random.split(jax.random.key(1), N_WORLDS))
+    q, v = np.asarray(states.data.qpos), np.asarray(states.data.qvel)
+    assert q.shape == (N_WORLDS, 2) and v.shape == (N_WORLDS, 2)
+    # dm-control: cart 0.01 N(0,1), hinge pi + 0.01 N(0,1), qvel 0.01 N(0,1)
+    np.testing.assert_allclose(q.mean(0), [0.0, np.pi], atol=4 * 0.01 / np.sqrt(N_WORLDS))
+    np.testing.assert_allclose(q.std(0), [0.01, 0.01], rtol=0.15)
+    np.testing.assert_allclose(v.std(0), [0.01, 0.01], rtol=0.15)
+    assert np.all(np.asarray(states.t) == 0)
+
+
+def test_cheetah_reset_settles_like_dm_control(envs):
+    """Same joint sample as dm-control's task RNG draws, then the 200 settling steps: the same start state."""
+    from dm_control import suite
+    from mujoco import mjx
+
+    ensure_gl_backend()
+    env = envs["cheetah_run"].env
+    dm = suite.load("cheetah", "run", task_kwargs={"random": 7})
+    dm.reset()
+    mm = env.mj_model
+    lim = np.flatnonzero(mm.jnt_limited)
+    sample = np.random.RandomState(7).uniform(*mm.jnt_range[lim].T)
+    settled = jax.jit(lambda x: mjx_env.cheetah_settle(env, mjx.make_data(env.model), x))(
+        jnp.asarray(sample, jnp.float32))
+    np.testing.assert_allclose(np.asarray(settled.qpos), dm.physics.data.qpos, atol=1e-4)
+    assert float(settled.time) == 0.0 and dm.physics.data.time == 0.0
+
+
+def test_batched_worlds_are_independent_and_auto_reset_replaces_only_finished_ones(envs):
+    j = envs["cartpole_swingup"]
+    states = j.vreset(jax.random.split(jax.random.key(3), N_WORLDS))
+    actions = jnp.linspace(-1.0, 1.0, N_WORLDS)[:, None]
+    batched, rewards, done = j.vstep(states, actions)
+    assert rewards.shape == (N_WORLDS,) and done.shape == (N_WORLDS,) and rewards.dtype == jnp.float32
+    for k in (0, 1, N_WORLDS - 1):  # world k alone gives the same as world k of the batch
+        one = jax.tree_util.tree_map(lambda x: x[k], states)
+        s1, r1, _ = j.step(one, actions[k])
+        np.testing.assert_allclose(np.asarray(s1.data.qpos), np.asarray(batched.data.qpos[k]), atol=1e-6)
+        np.testing.assert_allclose(float(r1), float(rewards[k]), atol=1e-6)
+    assert not np.allclose(np.asarray(batched.data.qpos[0]), np.asarray(batched.data.qpos[1]))
+    finished = batched.replace(t=batched.t.at[1].set(1000))
+    done = finished.t >= 1000
+    fresh = j.vauto(finished, done, jax.random.split(jax.random.key(4), N_WORLDS))
+    t = np.asarray(fresh.t)
+    assert t[1] == 0 and np.all(np.delete(t, 1) == 8)
+    np.testing.assert_array_equal(np.asarray(fresh.data.qpos[0]), np.asarray(batched.data.qpos[0]))
+    assert abs(float(fresh.data.qpos[1, 1]) - np.pi) < 0.05  # world 1 starts over, hanging down
