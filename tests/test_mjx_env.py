@@ -1,8 +1,11 @@
 """The MJX physics backend (issue 11, first part) against dm-control: reward shapes, rollouts, resets, batching.
 
-Horizons: MJX simulates in float32 and MuJoCo in float64, so trajectories drift apart slowly (cartpole: 4e-4 in
-qpos after 100 agent steps = 800 simulator steps; cheetah 3e-4 after 250); the parity tests stop where float32
-rounding alone stays inside the tolerances (qpos 1e-4, rewards 1e-5 per agent step).
+Horizons: MJX simulates in float32 and MuJoCo in float64, so trajectories drift apart (cartpole: 4e-4 in qpos
+after 100 agent steps = 800 simulator steps; cheetah 3e-4 after 250); the parity tests stop where float32
+rounding alone stays inside the tolerances (qpos 1e-4, rewards 1e-5 per agent step). walker_walk needs a short
+horizon: it starts in a random pose in the air, and from its first foot contact with the floor (agent step 8 of
+this rollout) the float32 trajectory leaves 1e-4 (5e-3 two steps later), as a contact onset amplifies any
+rounding; float64 MuJoCo itself moves 4e-4 away after 50 agent steps from a 1e-7 perturbation of qpos.
 """
 import jax
 import jax.numpy as jnp
@@ -11,7 +14,7 @@ import pytest
 
 from ambs_jax.envs import ensure_gl_backend, mjx_env
 
-HORIZON = {"cartpole_swingup": 25, "cheetah_run": 50}  # agent steps compared
+HORIZON = {"cartpole_swingup": 25, "cheetah_run": 50, "walker_walk": 7}  # agent steps compared
 N_WORLDS = 256
 
 
@@ -143,3 +146,25 @@ def test_batched_worlds_are_independent_and_auto_reset_replaces_only_finished_on
     assert t[1] == 0 and np.all(np.delete(t, 1) == 8)
     np.testing.assert_array_equal(np.asarray(fresh.data.qpos[0]), np.asarray(batched.data.qpos[0]))
     assert abs(float(fresh.data.qpos[1, 1]) - np.pi) < 0.05  # world 1 starts over, hanging down
+
+
+def test_walker_reset_draws_dm_controls_joints_and_steps_its_control_timestep(envs):
+    """randomize_limited_and_rotational_joints: limited joints in range, the unlimited hinge (rooty) in
+    [-pi, pi], the unlimited slides (rootx, rootz) at qpos0; one env step = 10 simulator steps of 2.5 ms."""
+    import mujoco
+
+    j = envs["walker_walk"]
+    env, mm = j.env, j.env.mj_model
+    assert env.n_sub_steps == 10 and env.action_repeat == 2 and env.action_dim == 6
+    states = j.vreset(jax.random.split(jax.random.key(5), N_WORLDS))
+    q = np.asarray(states.data.qpos)
+    name = lambda i: mujoco.mj_id2name(mm, mujoco.mjtObj.mjOBJ_JOINT, i)  # noqa: E731
+    for jnt in range(mm.njnt):
+        col = q[:, mm.jnt_qposadr[jnt]]
+        if mm.jnt_limited[jnt]:
+            lo, hi = mm.jnt_range[jnt]
+            assert col.min() >= lo and col.max() <= hi and col.std() > 0.2 * (hi - lo), name(jnt)
+        elif mm.jnt_type[jnt] == mujoco.mjtJoint.mjJNT_HINGE:
+            assert col.min() >= -np.pi and col.max() <= np.pi and col.std() > 1.5, name(jnt)
+        else:
+            np.testing.assert_array_equal(col, mm.qpos0[mm.jnt_qposadr[jnt]], err_msg=name(jnt))

@@ -6,8 +6,9 @@ dm-control's XML enables for its own diagnostics, so it is cleared: energy is ne
 Reset distributions, rewards (dm-control's ``tolerance`` shapes, `tolerance` below) and the 1,000-step time limit
 are written here in JAX from dm-control's task definitions.
 
-One environment step is dm-control's "legacy" step: ``mj_step`` followed by the position and velocity stages at
-the new state, so the reward reads the state it lands in, as ``physics.step()`` leaves it. An agent step repeats
+One environment step is dm-control's: its control timestep's worth of ``mj_step`` (walker: 10, cartpole and cheetah: 1)
+followed, as its "legacy" ``physics.step()`` does, by the position and velocity stages at the new state, so the
+reward reads the state the step lands in. An agent step repeats
 the action ``action_repeat`` times and sums the rewards (as `ambs_jax.envs.dmc.DMCEnv`).
 
 Everything is a pure function of an immutable `EnvState`; batch worlds with ``jax.vmap``:
@@ -18,7 +19,7 @@ Everything is a pure function of an immutable `EnvState`; batch worlds with ``ja
     states = jax.jit(jax.vmap(env.auto_reset))(states, done, keys)             # finished worlds start over
 
 Pixels are not here yet: they come from MJX's ray tracer (``mjx.create_render_context`` / ``render``), which
-needs the Warp package (issue 11's next part). Tasks so far: cartpole_swingup, cheetah_run.
+needs the Warp package (issue 11's next part). Tasks so far: cartpole_swingup, cheetah_run, walker_walk.
 """
 from __future__ import annotations
 
@@ -99,6 +100,11 @@ def _kinematics(m, d):
     return mjx.subtree_vel(m, d)
 
 
+def _subtree_linvel(d):
+    impl = getattr(d, "_impl", None)  # newer MJX keeps the JAX backend's extra fields there
+    return impl.subtree_linvel if impl is not None and hasattr(impl, "subtree_linvel") else d.subtree_linvel
+
+
 def _cartpole_reset(env: "MJXEnv", d, key):
     """Cart at 0.01 N(0, 1), pole hanging down at pi + 0.01 N(0, 1), velocities 0.01 N(0, 1) (swing-up)."""
     k1, k2 = jax.random.split(key)
@@ -159,11 +165,33 @@ def cheetah_settle(env: "MJXEnv", d, joint_sample):
 
 def _cheetah_reward(env: "MJXEnv", d):
     """tolerance(forward speed of the torso subtree, (10, inf), margin 10, linear, 0 at the margin)."""
-    impl = getattr(d, "_impl", None)  # newer MJX keeps the JAX backend's extra fields there
-    linvel = impl.subtree_linvel if impl is not None and hasattr(impl, "subtree_linvel") else d.subtree_linvel
-    speed = linvel[env.torso_body, 0]
+    speed = _subtree_linvel(d)[env.torso_body, 0]
     return tolerance(speed, bounds=(CHEETAH_RUN_SPEED, float("inf")), margin=CHEETAH_RUN_SPEED,
                      value_at_margin=0.0, sigmoid="linear")
+
+
+WALKER_STAND_HEIGHT = 1.2
+WALKER_WALK_SPEED = 1.0
+
+
+def _randomize_limited_and_rotational(env: "MJXEnv", d, key):
+    """dm-control's randomize_limited_and_rotational_joints for hinge / slide models: limited joints uniform in
+    their range, unlimited hinges uniform in [-pi, pi], unlimited slides left at qpos0."""
+    lo, hi = env.random_joint_bounds
+    u = jax.random.uniform(key, lo.shape, d.qpos.dtype)
+    return d.replace(qpos=d.qpos.at[env.random_joint_qpos].set(lo + (hi - lo) * u))
+
+
+def _walker_reward(env: "MJXEnv", d):
+    """stand * (5 move + 1) / 6: stand = (3 tolerance(torso height, (1.2, inf), margin 0.6) + upright) / 4,
+    move = tolerance(forward speed, (1, inf), margin 0.5, linear, 0.5 at the margin)."""
+    torso = env.torso_body
+    standing = tolerance(d.xpos[torso, 2], bounds=(WALKER_STAND_HEIGHT, float("inf")), margin=WALKER_STAND_HEIGHT / 2)
+    upright = (1.0 + d.xmat[torso, 2, 2]) / 2.0
+    stand = (3.0 * standing + upright) / 4.0
+    move = tolerance(_subtree_linvel(d)[torso, 0], bounds=(WALKER_WALK_SPEED, float("inf")),
+                     margin=WALKER_WALK_SPEED / 2, value_at_margin=0.5, sigmoid="linear")
+    return stand * (5.0 * move + 1.0) / 6.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,6 +205,7 @@ class TaskDef:
 TASKS = {
     "cartpole_swingup": TaskDef("cartpole", _cartpole_reset, _cartpole_reward, {"num_poles": 1}),
     "cheetah_run": TaskDef("cheetah", _cheetah_reset, _cheetah_reward),
+    "walker_walk": TaskDef("walker", _randomize_limited_and_rotational, _walker_reward),
 }
 
 
@@ -195,11 +224,20 @@ def load_model(task: str):
     return model
 
 
+def control_sub_steps(task: str) -> int:
+    """Simulator steps per dm-control environment step (its control timestep / the model timestep)."""
+    from dm_control import suite
+
+    domain, name = task.split("_", 1)
+    env = suite.load(domain, name)
+    return int(env._n_sub_steps)  # noqa: SLF001  (dm-control keeps it private; set by its control_timestep)
+
+
 class EnvState(struct.PyTreeNode):
     """One world: its MJX data (position / velocity stages current) and simulator steps into the episode."""
 
     data: object
-    t: jax.Array  # int32
+    t: jax.Array  # int32: environment (control) steps into the episode
 
 
 class MJXEnv:
@@ -211,6 +249,7 @@ class MJXEnv:
         self.task = task
         self.mj_model = load_model(task)  # refuses tasks without a definition here
         self.taskdef = TASKS[task]
+        self.n_sub_steps = control_sub_steps(task)
         self.model = mjx.put_model(self.mj_model)
         self.action_repeat = int(action_repeat or ACTION_REPEAT.get(task, DEFAULT_ACTION_REPEAT))
         if self.action_repeat < 1:
@@ -227,6 +266,13 @@ class MJXEnv:
         import mujoco
 
         self.torso_body = max(0, mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_BODY, "torso"))
+        # joints randomize_limited_and_rotational_joints draws, in its order (hinge / slide only here)
+        hinge, slide = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
+        rand = [(j, tuple(mm.jnt_range[j]) if mm.jnt_limited[j] else (-math.pi, math.pi)) for j in range(mm.njnt)
+                if mm.jnt_type[j] in (hinge, slide) and (mm.jnt_limited[j] or mm.jnt_type[j] == hinge)]
+        self.random_joint_qpos = np.asarray([mm.jnt_qposadr[j] for j, _ in rand], np.int32)
+        self.random_joint_bounds = (jnp.asarray([b[0] for _, b in rand], jnp.float32),
+                                    jnp.asarray([b[1] for _, b in rand], jnp.float32))
 
     # -- pure functions ------------------------------------------------------------------------------------
     def reset(self, key) -> EnvState:
@@ -238,22 +284,27 @@ class MJXEnv:
         d = self.taskdef.reset(self, d, key)
         return EnvState(data=mjx.forward(self.model, d), t=jnp.zeros((), jnp.int32))
 
-    def sim_step(self, d, action):
-        """One legacy dm-control step: mj_step with ctrl = action, then the position / velocity stages."""
+    def control_step(self, d, action):
+        """One dm-control environment step (legacy physics.step): `n_sub_steps` mj_steps with ctrl = action
+        (walker: 10 of 2.5 ms each; cartpole, cheetah: 1), then the position / velocity stages."""
         from mujoco import mjx
 
-        d = mjx.step(self.model, d.replace(ctrl=action.astype(d.ctrl.dtype)))
+        d = d.replace(ctrl=action.astype(d.ctrl.dtype))
+        if self.n_sub_steps == 1:
+            d = mjx.step(self.model, d)
+        else:
+            d = jax.lax.fori_loop(0, self.n_sub_steps, lambda _, x: mjx.step(self.model, x), d)
         return _kinematics(self.model, d)
 
     def step(self, state: EnvState, action) -> tuple[EnvState, jax.Array, jax.Array]:
-        """One agent step: `action_repeat` simulator steps (stopping at the time limit), rewards summed.
+        """One agent step: `action_repeat` environment steps (stopping at the time limit), rewards summed.
         Returns (state, reward, done); done = the 1,000-step time limit (no early termination in these tasks)."""
         action = jnp.clip(action, -1.0, 1.0)
 
         def body(carry, _):
             d, t, total = carry
             live = t < self.episode_sim_steps
-            d_new = self.sim_step(d, action)
+            d_new = self.control_step(d, action)
             d = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), d_new, d)
             total = total + jnp.where(live, self.taskdef.reward(self, d_new), 0.0)
             return (d, t + live.astype(jnp.int32), total), None
