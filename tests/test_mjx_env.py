@@ -14,7 +14,7 @@ import pytest
 
 from ambs_jax.envs import ensure_gl_backend, mjx_env
 
-HORIZON = {"cartpole_swingup": 25, "cheetah_run": 50, "walker_walk": 7}  # agent steps compared
+HORIZON = {"cartpole_swingup": 25, "cheetah_run": 50, "walker_walk": 7, "reacher_easy": 25}  # agent steps
 N_WORLDS = 256
 
 
@@ -69,8 +69,7 @@ def test_random_action_rollout_matches_dm_control(task, envs):
     domain, name = task.split("_", 1)
     dm = suite.load(domain, name, task_kwargs={"random": 3})
     dm.reset()
-    state = mjx_env.EnvState(data=mjx_env._kinematics(env.model, mjx.put_data(env.mj_model, dm.physics.data.ptr)),
-                             t=jnp.int32(0))
+    state = env.from_dm_control(dm.physics)
     rng = np.random.default_rng(0)
     for i in range(HORIZON[task]):
         a = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
@@ -168,3 +167,30 @@ def test_walker_reset_draws_dm_controls_joints_and_steps_its_control_timestep(en
             assert col.min() >= -np.pi and col.max() <= np.pi and col.std() > 1.5, name(jnt)
         else:
             np.testing.assert_array_equal(col, mm.qpos0[mm.jnt_qposadr[jnt]], err_msg=name(jnt))
+
+
+def test_reacher_target_is_world_state_and_touching_it_pays(envs):
+    """The target dm-control writes into the model is per-world state: its distribution (radius .05-.20), and
+    the reward (1 on touching) with the target put on the finger, against dm-control doing the same."""
+    from dm_control import suite
+
+    ensure_gl_backend()
+    j = envs["reacher_easy"]
+    env = j.env
+    states = j.vreset(jax.random.split(jax.random.key(6), N_WORLDS))
+    r = np.linalg.norm(np.asarray(states.task_state), axis=1)
+    assert states.task_state.shape == (N_WORLDS, 2) and r.min() >= 0.05 - 1e-6 and r.max() <= 0.20 + 1e-6
+    tgt = mjx_env._geom(env.mj_model, "target")
+    np.testing.assert_allclose(np.asarray(states.data.geom_xpos[:, tgt, :2]), np.asarray(states.task_state),
+                               atol=1e-5)  # the renderer and the reward see each world's own target
+    dm = suite.load("reacher", "easy", task_kwargs={"random": 2})
+    dm.reset()
+    finger = dm.physics.named.data.geom_xpos["finger", :2].copy()
+    dm.physics.named.model.geom_pos["target", :2] = finger
+    dm.physics.forward()
+    state = env.from_dm_control(dm.physics)
+    np.testing.assert_allclose(np.asarray(state.task_state), finger, atol=1e-6)
+    a = np.zeros(env.action_dim, np.float32)
+    r_dm = sum(dm.step(a).reward for _ in range(env.action_repeat))
+    _, r, _ = j.step(state, jnp.asarray(a))
+    assert r_dm == env.action_repeat and float(r) == pytest.approx(r_dm)

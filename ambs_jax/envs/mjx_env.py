@@ -19,7 +19,8 @@ Everything is a pure function of an immutable `EnvState`; batch worlds with ``ja
     states = jax.jit(jax.vmap(env.auto_reset))(states, done, keys)             # finished worlds start over
 
 Pixels are not here yet: they come from MJX's ray tracer (``mjx.create_render_context`` / ``render``), which
-needs the Warp package (issue 11's next part). Tasks so far: cartpole_swingup, cheetah_run, walker_walk.
+needs the Warp package (issue 11's next part). Tasks so far: cartpole_swingup, cheetah_run, walker_walk,
+reacher_easy.
 """
 from __future__ import annotations
 
@@ -194,18 +195,62 @@ def _walker_reward(env: "MJXEnv", d):
     return stand * (5.0 * move + 1.0) / 6.0
 
 
+REACHER_EASY_TARGET_SIZE = 0.05
+
+
+def _geom(m, name: str) -> int:
+    import mujoco
+
+    return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+
+
+def _reacher_easy_edits(mm):
+    """Reacher(target_size=.05).initialize_episode sets the target's radius (every episode, the same)."""
+    mm.geom_size[_geom(mm, "target"), 0] = REACHER_EASY_TARGET_SIZE
+
+
+def _reacher_target(env: "MJXEnv", key):
+    """The target's (x, y) = radius (sin angle, cos angle), angle ~ U(0, 2 pi), radius ~ U(.05, .20): dm-control
+    writes it into the model (geom_pos), so here it is per-world state."""
+    ka, kr = jax.random.split(key)
+    angle = jax.random.uniform(ka, (), jnp.float32, 0.0, 2.0 * math.pi)
+    radius = jax.random.uniform(kr, (), jnp.float32, 0.05, 0.20)
+    return jnp.stack([radius * jnp.sin(angle), radius * jnp.cos(angle)])
+
+
+def _reacher_world(env: "MJXEnv", target):
+    g = _geom(env.mj_model, "target")
+    return env.model.replace(geom_pos=env.model.geom_pos.at[g, :2].set(target))
+
+
+def _reacher_reward(env: "MJXEnv", d):
+    """1 when the finger touches the target (centre distance in the plane <= the sum of their radii), else 0."""
+    mm = env.mj_model
+    t, f = _geom(mm, "target"), _geom(mm, "finger")
+    dist = jnp.linalg.norm(d.geom_xpos[t, :2] - d.geom_xpos[f, :2])
+    return tolerance(dist, bounds=(0.0, float(mm.geom_size[t, 0] + mm.geom_size[f, 0])))
+
+
 @dataclasses.dataclass(frozen=True)
 class TaskDef:
     domain: str
     reset: Callable  # (env, data at qpos0 / qvel 0, key) -> data
     reward: Callable  # (env, data after a legacy step) -> scalar
     model_kwargs: dict = dataclasses.field(default_factory=dict)
+    sample_task_state: Callable | None = None  # (env, key) -> (k,): what the task randomises in the model
+    world_model: Callable | None = None  # (env, task_state) -> mjx model of that world
+    model_edits: Callable | None = None  # (MjModel) -> None: constant edits the task makes (reacher's size)
+    task_state_of: Callable | None = None  # (MjModel) -> (k,): the task state a dm-control model holds
 
 
 TASKS = {
     "cartpole_swingup": TaskDef("cartpole", _cartpole_reset, _cartpole_reward, {"num_poles": 1}),
     "cheetah_run": TaskDef("cheetah", _cheetah_reset, _cheetah_reward),
     "walker_walk": TaskDef("walker", _randomize_limited_and_rotational, _walker_reward),
+    "reacher_easy": TaskDef("reacher", _randomize_limited_and_rotational, _reacher_reward,
+                            sample_task_state=_reacher_target, world_model=_reacher_world,
+                            model_edits=_reacher_easy_edits,
+                            task_state_of=lambda mm: mm.geom_pos[_geom(mm, "target"), :2]),
 }
 
 
@@ -221,6 +266,8 @@ def load_model(task: str):
     xml, assets = module.get_model_and_assets(**TASKS[task].model_kwargs)
     model = mujoco.MjModel.from_xml_string(xml.decode() if isinstance(xml, bytes) else xml, assets)
     model.opt.enableflags &= ~int(mujoco.mjtEnableBit.mjENBL_ENERGY)
+    if TASKS[task].model_edits:
+        TASKS[task].model_edits(model)
     return model
 
 
@@ -234,10 +281,12 @@ def control_sub_steps(task: str) -> int:
 
 
 class EnvState(struct.PyTreeNode):
-    """One world: its MJX data (position / velocity stages current) and simulator steps into the episode."""
+    """One world: its MJX data (position / velocity stages current), env steps into the episode, and what the
+    task randomises in the MODEL at reset, kept as state (reacher: the target's x, y; else empty)."""
 
     data: object
     t: jax.Array  # int32: environment (control) steps into the episode
+    task_state: jax.Array  # float32 (k,)
 
 
 class MJXEnv:
@@ -281,37 +330,56 @@ class MJXEnv:
         from mujoco import mjx
 
         d = mjx.make_data(self.model)
-        d = self.taskdef.reset(self, d, key)
-        return EnvState(data=mjx.forward(self.model, d), t=jnp.zeros((), jnp.int32))
+        k_joints, k_task = jax.random.split(key)
+        d = self.taskdef.reset(self, d, k_joints)
+        ts = (self.taskdef.sample_task_state(self, k_task) if self.taskdef.sample_task_state
+              else jnp.zeros((0,), jnp.float32))
+        return EnvState(data=mjx.forward(self.world_model(ts), d), t=jnp.zeros((), jnp.int32), task_state=ts)
 
-    def control_step(self, d, action):
+    def from_dm_control(self, physics) -> EnvState:
+        """The EnvState of a dm-control physics of the same task (its data, and the task state its model holds),
+        e.g. to continue one of its episodes in MJX. Host-side, not jittable."""
+        from mujoco import mjx
+
+        ts = (jnp.asarray(self.taskdef.task_state_of(physics.model.ptr), jnp.float32) if self.taskdef.task_state_of
+              else jnp.zeros((0,), jnp.float32))
+        m = self.world_model(ts)
+        d = mjx.put_data(self.mj_model, physics.data.ptr)
+        return EnvState(data=_kinematics(m, d), t=jnp.int32(0), task_state=ts)
+
+    def world_model(self, task_state):
+        """The MJX model of one world: the shared model with its task state written in (reacher's target)."""
+        return self.taskdef.world_model(self, task_state) if self.taskdef.world_model else self.model
+
+    def control_step(self, d, action, m):
         """One dm-control environment step (legacy physics.step): `n_sub_steps` mj_steps with ctrl = action
         (walker: 10 of 2.5 ms each; cartpole, cheetah: 1), then the position / velocity stages."""
         from mujoco import mjx
 
         d = d.replace(ctrl=action.astype(d.ctrl.dtype))
         if self.n_sub_steps == 1:
-            d = mjx.step(self.model, d)
+            d = mjx.step(m, d)
         else:
-            d = jax.lax.fori_loop(0, self.n_sub_steps, lambda _, x: mjx.step(self.model, x), d)
-        return _kinematics(self.model, d)
+            d = jax.lax.fori_loop(0, self.n_sub_steps, lambda _, x: mjx.step(m, x), d)
+        return _kinematics(m, d)
 
     def step(self, state: EnvState, action) -> tuple[EnvState, jax.Array, jax.Array]:
         """One agent step: `action_repeat` environment steps (stopping at the time limit), rewards summed.
         Returns (state, reward, done); done = the 1,000-step time limit (no early termination in these tasks)."""
         action = jnp.clip(action, -1.0, 1.0)
+        m = self.world_model(state.task_state)
 
         def body(carry, _):
             d, t, total = carry
             live = t < self.episode_sim_steps
-            d_new = self.control_step(d, action)
+            d_new = self.control_step(d, action, m)
             d = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), d_new, d)
             total = total + jnp.where(live, self.taskdef.reward(self, d_new), 0.0)
             return (d, t + live.astype(jnp.int32), total), None
 
         (d, t, reward), _ = jax.lax.scan(body, (state.data, state.t, jnp.zeros((), jnp.float32)), None,
                                          length=self.action_repeat)
-        return EnvState(data=d, t=t), reward, t >= self.episode_sim_steps
+        return state.replace(data=d, t=t), reward, t >= self.episode_sim_steps
 
     def auto_reset(self, state: EnvState, done, key) -> EnvState:
         """`state` where not done, else a fresh episode drawn with `key`."""
