@@ -14,7 +14,8 @@ import pytest
 
 from ambs_jax.envs import ensure_gl_backend, mjx_env
 
-HORIZON = {"cartpole_swingup": 25, "cheetah_run": 50, "walker_walk": 7, "reacher_easy": 25}  # agent steps
+HORIZON = {"cartpole_swingup": 25, "cheetah_run": 50, "walker_walk": 7, "reacher_easy": 25,
+           "finger_spin": 25}  # agent steps compared
 N_WORLDS = 256
 
 
@@ -194,3 +195,33 @@ def test_reacher_target_is_world_state_and_touching_it_pays(envs):
     r_dm = sum(dm.step(a).reward for _ in range(env.action_repeat))
     _, r, _ = j.step(state, jnp.asarray(a))
     assert r_dm == env.action_repeat and float(r) == pytest.approx(r_dm)
+
+
+def test_finger_reset_is_collision_free_and_spinning_pays(envs):
+    """_set_random_joint_angles redraws until no contact: every reset world has none in MuJoCo's own forward
+    pass; the reward is 1 per env step while the hinge turns at <= -15 rad/s, as dm-control's."""
+    import mujoco
+    from dm_control import suite
+
+    ensure_gl_backend()
+    j = envs["finger_spin"]
+    env, mm = j.env, j.env.mj_model
+    assert env.n_sub_steps == 2 and env.action_repeat == 2
+    states = j.vreset(jax.random.split(jax.random.key(8), N_WORLDS))
+    q = np.asarray(states.data.qpos, np.float64)
+    data = mujoco.MjData(mm)
+    for k in range(0, N_WORLDS, 8):
+        data.qpos[:] = q[k]
+        mujoco.mj_forward(mm, data)
+        assert data.ncon == 0, k
+    assert q[:, env.finger_hinge_dof].std() > 1.5  # the spinner's unlimited hinge is drawn in [-pi, pi]
+    dm = suite.load("finger", "spin", task_kwargs={"random": 4})
+    dm.reset()
+    dm.physics.named.data.qvel["hinge"] = -20.0
+    dm.physics.forward()
+    state = env.from_dm_control(dm.physics)
+    a = np.zeros(env.action_dim, np.float32)
+    r_dm = sum(dm.step(a).reward for _ in range(env.action_repeat))
+    s1, r, _ = j.step(state, jnp.asarray(a))
+    assert r_dm == 2.0 and float(r) == 2.0
+    np.testing.assert_allclose(np.asarray(s1.data.qvel), dm.physics.data.qvel, atol=1e-4)

@@ -20,7 +20,7 @@ Everything is a pure function of an immutable `EnvState`; batch worlds with ``ja
 
 Pixels are not here yet: they come from MJX's ray tracer (``mjx.create_render_context`` / ``render``), which
 needs the Warp package (issue 11's next part). Tasks so far: cartpole_swingup, cheetah_run, walker_walk,
-reacher_easy.
+reacher_easy, finger_spin (not yet: ball_in_cup_catch).
 """
 from __future__ import annotations
 
@@ -231,6 +231,55 @@ def _reacher_reward(env: "MJXEnv", d):
     return tolerance(dist, bounds=(0.0, float(mm.geom_size[t, 0] + mm.geom_size[f, 0])))
 
 
+FINGER_SPIN_VELOCITY = 15.0
+FINGER_MAX_ATTEMPTS = 1000
+
+
+def _contact(d):
+    impl = getattr(d, "_impl", None)
+    return impl.contact if impl is not None and hasattr(impl, "contact") else d.contact
+
+
+def _finger_spin_edits(mm):
+    """Spin.initialize_episode's constant edits: the target and tip sites hidden, the hinge's damping .03."""
+    import mujoco
+
+    for site in ("target", "tip"):
+        mm.site_rgba[mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_SITE, site), 3] = 0.0
+    hinge = mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_JOINT, "hinge")
+    mm.dof_damping[mm.jnt_dofadr[hinge]] = 0.03
+
+
+def _finger_reset(env: "MJXEnv", d, key):
+    """dm-control's _set_random_joint_angles: randomize_limited_and_rotational_joints, redrawn until the
+    forward pass finds no contact (at most 1,000 draws, as dm-control, which then raises; here the last draw
+    stays)."""
+    from mujoco import mjx
+
+    m = env.model
+
+    def draw(k):
+        dd = _randomize_limited_and_rotational(env, d, k)
+        return dd, jnp.any(_contact(mjx.forward(m, dd)).dist < 0)
+
+    def body(carry):
+        k, _, n, _ = carry
+        k, sub = jax.random.split(k)
+        dd, bad = draw(sub)
+        return k, dd, n + 1, bad
+
+    k0, sub = jax.random.split(key)
+    d0, bad0 = draw(sub)
+    _, dd, _, _ = jax.lax.while_loop(lambda c: c[3] & (c[2] < FINGER_MAX_ATTEMPTS), body,
+                                     (k0, d0, jnp.int32(1), bad0))
+    return dd
+
+
+def _finger_spin_reward(env: "MJXEnv", d):
+    """1 while the spinner turns at <= -15 rad/s (the hinge's joint velocity sensor), else 0."""
+    return jnp.where(d.qvel[env.finger_hinge_dof] <= -FINGER_SPIN_VELOCITY, 1.0, 0.0).astype(jnp.float32)
+
+
 @dataclasses.dataclass(frozen=True)
 class TaskDef:
     domain: str
@@ -247,6 +296,7 @@ TASKS = {
     "cartpole_swingup": TaskDef("cartpole", _cartpole_reset, _cartpole_reward, {"num_poles": 1}),
     "cheetah_run": TaskDef("cheetah", _cheetah_reset, _cheetah_reward),
     "walker_walk": TaskDef("walker", _randomize_limited_and_rotational, _walker_reward),
+    "finger_spin": TaskDef("finger", _finger_reset, _finger_spin_reward, model_edits=_finger_spin_edits),
     "reacher_easy": TaskDef("reacher", _randomize_limited_and_rotational, _reacher_reward,
                             sample_task_state=_reacher_target, world_model=_reacher_world,
                             model_edits=_reacher_easy_edits,
@@ -315,6 +365,8 @@ class MJXEnv:
         import mujoco
 
         self.torso_body = max(0, mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_BODY, "torso"))
+        hinge_joint = mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_JOINT, "hinge")
+        self.finger_hinge_dof = int(mm.jnt_dofadr[hinge_joint]) if hinge_joint >= 0 else -1
         # joints randomize_limited_and_rotational_joints draws, in its order (hinge / slide only here)
         hinge, slide = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
         rand = [(j, tuple(mm.jnt_range[j]) if mm.jnt_limited[j] else (-math.pi, math.pi)) for j in range(mm.njnt)
