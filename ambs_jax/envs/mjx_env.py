@@ -258,9 +258,9 @@ def _finger_reset(env: "MJXEnv", d, key):
 
     m = env.model
 
-    def draw(k):
+    def draw(k):  # the contacts need only the kinematics and the collision pass, not a whole forward
         dd = _randomize_limited_and_rotational(env, d, k)
-        return dd, jnp.any(_contact(mjx.forward(m, dd)).dist < 0)
+        return dd, jnp.any(_contact(mjx.collision(m, mjx.kinematics(m, dd))).dist < 0)
 
     def body(carry):
         k, _, n, _ = carry
