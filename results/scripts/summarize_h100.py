@@ -3,32 +3,14 @@
     python results/scripts/summarize_h100.py
 """
 import json
-import sys
 from pathlib import Path
 
-import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-from ambs_jax.logging import read_csv  # noqa: E402
+from loop_stats import PREAMBLE, read_csv, steady  # this folder: results/scripts
 
 RAW = Path(__file__).resolve().parents[1] / "raw" / "h100_20261213"
 OUT = Path(__file__).resolve().parents[1] / "loop_h100"
-PREAMBLE = "bundle preamble of ../shared/device/bundle.sh tensorboardX==2.6.5 (+ scikit-video wheel), carry .whl .gl"
-
-
-def steady(csv):
-    """Medians over the episodes with exactly one update per agent step (no seed phase, no catch-up)."""
-    c = read_csv(RAW / csv)
-    steps_per_ep = np.diff(np.concatenate([[0], c["agent_step"]]))
-    keep = c["n_updates"] == steps_per_ep
-    return {"episodes": int(keep.sum()), "env_frames_per_s": float(np.median(c["fps"][keep])),
-            "env_ms_per_agent_step": float(np.median(c["env_ms"][keep])),
-            "learner_wait_ms_per_agent_step": float(np.median(c["learner_ms"][keep])),
-            "seed_phase_env_frames_per_s": float(np.median(c["fps"][c["n_updates"] == 0][1:]))}
-
-
-one = steady("cheetah_run_train_full.csv")
-five = steady("cheetah_5seeds_seed0_train.csv")
+one = steady(RAW / "cheetah_run_train_full.csv", seed_phase=True)
+five = steady(RAW / "cheetah_5seeds_seed0_train.csv", seed_phase=True)
 walker = read_csv(RAW / "walker_walk_train.csv")
 seeds5 = json.loads((RAW / "benchmark_seeds5.json").read_text())["seed_records"][0]
 bench = json.loads((RAW.parents[1] / "benchmark_nvidia_h100_80gb_hbm3.json").read_text())

@@ -5,35 +5,18 @@ and 5-seed cheetah_run end to end, and (where its call ran) the bfloat16 conv tr
     python results/scripts/summarize_h200.py
 """
 import json
-import sys
 from pathlib import Path
 
-import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-from ambs_jax.logging import read_csv  # noqa: E402
+from loop_stats import PREAMBLE, steady  # this folder: results/scripts
 
 RAW = Path(__file__).resolve().parents[1] / "raw" / "h200_20261213"
 OUT = Path(__file__).resolve().parents[1] / "profile_h200"
-PREAMBLE = "bundle preamble of ../shared/device/bundle.sh tensorboardX==2.6.5 (+ scikit-video wheel), carry .whl .gl"
-
-
-def steady(csv):
-    """Medians over the episodes with exactly one update per agent step (no seed phase, no catch-up)."""
-    c = read_csv(RAW / csv)
-    steps_per_ep = np.diff(np.concatenate([[0], c["agent_step"]]))
-    keep = c["n_updates"] == steps_per_ep
-    return {"episodes": int(keep.sum()), "env_frames_per_s": float(np.median(c["fps"][keep])),
-            "env_ms_per_agent_step": float(np.median(c["env_ms"][keep])),
-            "learner_wait_ms_per_agent_step": float(np.median(c["learner_ms"][keep]))}
-
-
 bench = json.loads((RAW / "benchmark_seeds.json").read_text())
 b128 = bench["records"][0]
 stages = {r["stage"]: r["ms"] for r in bench["stages"]}
 unroll = {r["n_seeds"]: r for r in bench["seed_records"] if r["strategy"] == "unroll"}
-walker = steady("walker_walk_train.csv")
-five = steady("cheetah_5seeds_unroll_seed0_train.csv")
+walker = steady(RAW / "walker_walk_train.csv")
+five = steady(RAW / "cheetah_5seeds_unroll_seed0_train.csv")
 h100 = json.loads((RAW.parents[1] / "loop_h100.json").read_text())["cheetah_run_1_seed"]
 out = {
     "card": "NVIDIA H200 (16 host cores)", "date": "2026-12-13", "jax": bench["versions"]["jax"], "preamble": PREAMBLE,
