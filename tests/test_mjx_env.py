@@ -1,7 +1,7 @@
 """The MJX physics backend (issue 11, first part) against dm-control: reward shapes, rollouts, resets, batching.
 
 Horizons: MJX simulates in float32 and MuJoCo in float64, so trajectories drift apart (cartpole: 4e-4 in qpos
-after 100 agent steps = 800 simulator steps; cheetah 3e-4 after 250); the parity tests stop where float32
+after 100 agent steps = 800 env steps; cheetah 3e-4 after 250); the parity tests stop where float32
 rounding alone stays inside the tolerances (qpos 1e-4, rewards 1e-5 per agent step). walker_walk needs a short
 horizon: it starts in a random pose in the air, and from its first foot contact with the floor (agent step 8 of
 this rollout) the float32 trajectory leaves 1e-4 (5e-3 two steps later), as a contact onset amplifies any
@@ -82,7 +82,7 @@ def test_random_action_rollout_matches_dm_control(task, envs):
     assert int(state.t) == HORIZON[task] * env.action_repeat
 
 
-def test_time_limit_stops_at_1000_simulator_steps(envs):
+def test_time_limit_stops_at_1000_env_steps(envs):
     j = envs["cartpole_swingup"]  # action repeat 8: 1000 = 125 * 8
     env, step = j.env, j.step
     states = j.vreset(jax.random.split(jax.random.key(0), N_WORLDS))
@@ -90,7 +90,7 @@ def test_time_limit_stops_at_1000_simulator_steps(envs):
     near = state.replace(t=jnp.int32(1000 - 8))
     s1, _, done = step(near, jnp.zeros(1))
     assert bool(done) and int(s1.t) == 1000
-    # a repeat that would cross the limit stops at it: 3 live simulator steps, and the data stops moving
+    # a repeat that would cross the limit stops at it: 3 live env steps, and the data stops moving
     s2, r2, done2 = step(state.replace(t=jnp.int32(997)), jnp.ones(1))
     s3, _, _ = step(s2, jnp.ones(1))
     assert bool(done2) and int(s2.t) == 1000 and int(s3.t) == 1000

@@ -6,10 +6,10 @@ dm-control's XML enables for its own diagnostics, so it is cleared: energy is ne
 Reset distributions, rewards (dm-control's ``tolerance`` shapes, `tolerance` below) and the 1,000-step time limit
 are written here in JAX from dm-control's task definitions.
 
-One environment step is dm-control's: its control timestep's worth of ``mj_step`` (walker: 10, cartpole and cheetah: 1)
-followed, as its "legacy" ``physics.step()`` does, by the position and velocity stages at the new state, so the
-reward reads the state the step lands in. An agent step repeats
-the action ``action_repeat`` times and sums the rewards (as `ambs_jax.envs.dmc.DMCEnv`).
+One environment step is dm-control's: its control timestep's worth of ``mj_step`` (walker 10, finger 2, the
+others 1), followed, as its "legacy" ``physics.step()`` does, by the position and velocity stages at the new state,
+so the reward reads the state the step lands in. An agent step repeats the action ``action_repeat`` times and sums
+the rewards (as `ambs_jax.envs.dmc.DMCEnv`); an episode is 1,000 environment steps.
 
 Everything is a pure function of an immutable `EnvState`; batch worlds with ``jax.vmap``:
 
@@ -353,8 +353,8 @@ class MJXEnv:
         self.action_repeat = int(action_repeat or ACTION_REPEAT.get(task, DEFAULT_ACTION_REPEAT))
         if self.action_repeat < 1:
             raise ValueError(f"action_repeat must be >= 1, got {action_repeat}")
-        self.episode_sim_steps = SUITE_EPISODE_SIM_STEPS
-        self.episode_agent_steps = math.ceil(self.episode_sim_steps / self.action_repeat)
+        self.episode_env_steps = SUITE_EPISODE_SIM_STEPS
+        self.episode_agent_steps = math.ceil(self.episode_env_steps / self.action_repeat)
         self.action_dim = int(self.mj_model.nu)
         mm = self.mj_model
         # qpos indices of the limited joints (dm-control's cheetah reset assumes one dof per joint)
@@ -423,7 +423,7 @@ class MJXEnv:
 
         def body(carry, _):
             d, t, total = carry
-            live = t < self.episode_sim_steps
+            live = t < self.episode_env_steps
             d_new = self.control_step(d, action, m)
             d = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), d_new, d)
             total = total + jnp.where(live, self.taskdef.reward(self, d_new), 0.0)
@@ -431,7 +431,7 @@ class MJXEnv:
 
         (d, t, reward), _ = jax.lax.scan(body, (state.data, state.t, jnp.zeros((), jnp.float32)), None,
                                          length=self.action_repeat)
-        return state.replace(data=d, t=t), reward, t >= self.episode_sim_steps
+        return state.replace(data=d, t=t), reward, t >= self.episode_env_steps
 
     def auto_reset(self, state: EnvState, done, key) -> EnvState:
         """`state` where not done, else a fresh episode drawn with `key`."""
