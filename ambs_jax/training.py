@@ -133,7 +133,8 @@ def seed_abstract(tree, placement):
 
 class Placement:
     """Where the seed-stacked arrays live: all on the first device, or the seed axis sharded over `devices`
-    (a 1-D mesh; each device holds its seeds' TrainState and replay and updates them without communication). `stacked`: the sharding of seed-stacked arrays; `one`: that of one seed's arrays."""
+    (a 1-D mesh; each device holds its seeds' TrainState and replay and updates them without communication).
+    `stacked`: the sharding of seed-stacked arrays; `one`: that of one seed's arrays."""
 
     def __init__(self, n_seeds: int, shard: bool | None = None):
         devices = jax.devices()

@@ -397,41 +397,47 @@ print(n / (time.perf_counter() - t0), flush=True)
 """
 
 
-def bench_render_load(state, batch_size: int, n_procs: int, ns, key) -> tuple[dict, learner.TrainState]:
-    """The K = 1 update timed while n_procs processes step + render cheetah_run flat out (their GL backend is
-    MUJOCO_GL, EGL on the GPU machine, so they share the GPU with the update)."""
+def bench_render_load(state, batch_size: int, loads: list[int], ns, key) -> list[dict]:
+    """The K = 1 update (compiled once) timed alone and while n processes step + render cheetah_run flat out,
+    for each n in `loads` (their GL backend is MUJOCO_GL, EGL on the GPU machine: they share the GPU)."""
     import subprocess
 
     batch = synthetic(key, (batch_size,))
     compiled = jax.jit(learner._update, donate_argnums=0).lower(state, batch).compile()
-    calls, carry = _donating_calls(compiled, state, batch)
+    calls, _ = _donating_calls(compiled, state, batch)
     calls(max(1, ns.warmup))
-    alone, _ = _median_window(lambda: calls(ns.iters), ns.windows)
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    procs = [subprocess.Popen([sys.executable, "-c", _RENDER_LOOP, str(i)], stdout=subprocess.PIPE, text=True,
-                              env=env) for i in range(n_procs)]
-    try:
-        for p in procs:
-            line = p.stdout.readline().strip()
-            if line != "ready":
-                raise RuntimeError(f"a render-load process failed to start (exit {p.poll()}): is MUJOCO_GL set "
-                                   f"to a working backend (egl / osmesa)?")
-        time.sleep(1.0)
-        loaded, _ = _median_window(lambda: calls(ns.iters), ns.windows)
-    finally:
-        for p in procs:
-            p.terminate()
-        rates = []
-        for p in procs:
-            out, _ = p.communicate(timeout=60)
-            try:
-                rates.append(float(out.strip().splitlines()[-1]))
-            except (ValueError, IndexError):
-                rates.append(None)
-    rec = {"n_render_procs": n_procs, "batch_size": batch_size, "ms_per_update_alone": 1e3 * alone / ns.iters,
-           "ms_per_update_loaded": 1e3 * loaded / ns.iters, "render_proc_agent_steps_per_s": rates,
-           "mujoco_gl": os.environ.get("MUJOCO_GL")}
-    return rec, carry["state"]
+    records = []
+    for n_procs in loads:
+        alone, _ = _median_window(lambda: calls(ns.iters), ns.windows)
+        procs = [subprocess.Popen([sys.executable, "-c", _RENDER_LOOP, str(i)], stdout=subprocess.PIPE, text=True,
+                                  env=env) for i in range(n_procs)]
+        try:
+            for p in procs:
+                line = p.stdout.readline().strip()
+                if line != "ready":
+                    raise RuntimeError(f"a render-load process failed to start (exit {p.poll()}): is MUJOCO_GL "
+                                       f"set to a working backend (egl / osmesa)?")
+            time.sleep(1.0)
+            loaded, _ = _median_window(lambda: calls(ns.iters), ns.windows)
+        finally:
+            for p in procs:
+                p.terminate()
+            rates = []
+            for p in procs:
+                out, _ = p.communicate(timeout=60)
+                try:
+                    rates.append(float(out.strip().splitlines()[-1]))
+                except (ValueError, IndexError):
+                    rates.append(None)
+        rec = {"n_render_procs": n_procs, "batch_size": batch_size, "ms_per_update_alone": 1e3 * alone / ns.iters,
+               "ms_per_update_loaded": 1e3 * loaded / ns.iters, "render_proc_agent_steps_per_s": rates,
+               "mujoco_gl": os.environ.get("MUJOCO_GL")}
+        records.append(rec)
+        print(f"[benchmark] update B={batch_size} beside {n_procs} rendering processes: "
+              f"{rec['ms_per_update_loaded']:.3f} ms (alone {rec['ms_per_update_alone']:.3f} ms); they ran "
+              f"{rates} agent steps/s", flush=True)
+    return records
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -658,14 +664,8 @@ def main(argv: list[str] | None = None) -> int:
 
     render_records = []
     if ns.render_load:
-        state = learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state)
-        for n_procs in ns.render_load:
-            rec, state = bench_render_load(state, ns.batch_sizes[0], n_procs, ns, jax.random.fold_in(k_data, 555))
-            render_records.append(rec)
-            print(f"[benchmark] update B={rec['batch_size']} beside {n_procs} rendering processes: "
-                  f"{rec['ms_per_update_loaded']:.3f} ms (alone {rec['ms_per_update_alone']:.3f} ms); they ran "
-                  f"{rec['render_proc_agent_steps_per_s']} agent steps/s", flush=True)
-        del state
+        render_records = bench_render_load(learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state), ns.batch_sizes[0],
+                                           ns.render_load, ns, jax.random.fold_in(k_data, 555))
 
     seed_records = []
     for strategy in ns.seed_strategies if ns.seeds else []:

@@ -101,9 +101,10 @@ def _kinematics(m, d):
     return mjx.subtree_vel(m, d)
 
 
-def _subtree_linvel(d):
-    impl = getattr(d, "_impl", None)  # newer MJX keeps the JAX backend's extra fields there
-    return impl.subtree_linvel if impl is not None and hasattr(impl, "subtree_linvel") else d.subtree_linvel
+def _jax_field(d, name: str):
+    """A field of MJX data that newer MJX keeps in the JAX backend's `_impl` (contact, subtree_linvel)."""
+    impl = getattr(d, "_impl", None)
+    return getattr(impl, name) if impl is not None and hasattr(impl, name) else getattr(d, name)
 
 
 def _cartpole_reset(env: "MJXEnv", d, key):
@@ -166,7 +167,7 @@ def cheetah_settle(env: "MJXEnv", d, joint_sample):
 
 def _cheetah_reward(env: "MJXEnv", d):
     """tolerance(forward speed of the torso subtree, (10, inf), margin 10, linear, 0 at the margin)."""
-    speed = _subtree_linvel(d)[env.torso_body, 0]
+    speed = _jax_field(d, "subtree_linvel")[env.torso_body, 0]
     return tolerance(speed, bounds=(CHEETAH_RUN_SPEED, float("inf")), margin=CHEETAH_RUN_SPEED,
                      value_at_margin=0.0, sigmoid="linear")
 
@@ -190,7 +191,7 @@ def _walker_reward(env: "MJXEnv", d):
     standing = tolerance(d.xpos[torso, 2], bounds=(WALKER_STAND_HEIGHT, float("inf")), margin=WALKER_STAND_HEIGHT / 2)
     upright = (1.0 + d.xmat[torso, 2, 2]) / 2.0
     stand = (3.0 * standing + upright) / 4.0
-    move = tolerance(_subtree_linvel(d)[torso, 0], bounds=(WALKER_WALK_SPEED, float("inf")),
+    move = tolerance(_jax_field(d, "subtree_linvel")[torso, 0], bounds=(WALKER_WALK_SPEED, float("inf")),
                      margin=WALKER_WALK_SPEED / 2, value_at_margin=0.5, sigmoid="linear")
     return stand * (5.0 * move + 1.0) / 6.0
 
@@ -235,11 +236,6 @@ FINGER_SPIN_VELOCITY = 15.0
 FINGER_MAX_ATTEMPTS = 1000
 
 
-def _contact(d):
-    impl = getattr(d, "_impl", None)
-    return impl.contact if impl is not None and hasattr(impl, "contact") else d.contact
-
-
 def _finger_spin_edits(mm):
     """Spin.initialize_episode's constant edits: the target and tip sites hidden, the hinge's damping .03."""
     import mujoco
@@ -260,7 +256,7 @@ def _finger_reset(env: "MJXEnv", d, key):
 
     def draw(k):  # the contacts need only the kinematics and the collision pass, not a whole forward
         dd = _randomize_limited_and_rotational(env, d, k)
-        return dd, jnp.any(_contact(mjx.collision(m, mjx.kinematics(m, dd))).dist < 0)
+        return dd, jnp.any(_jax_field(mjx.collision(m, mjx.kinematics(m, dd)), "contact").dist < 0)
 
     def body(carry):
         k, _, n, _ = carry
