@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 from ambs_jax.envs import ensure_gl_backend, mjx_env
+from ambs_jax.envs.dmc import split_task_name
 
 HORIZON = {"cartpole_swingup": 25, "cheetah_run": 50, "walker_walk": 7, "reacher_easy": 25,
-           "finger_spin": 25}  # agent steps compared
+           "finger_spin": 25, "ball_in_cup_catch": 25}  # agent steps compared
 N_WORLDS = 256
 
 
@@ -67,8 +68,7 @@ def test_random_action_rollout_matches_dm_control(task, envs):
 
     ensure_gl_backend()
     env, step = envs[task].env, envs[task].step
-    domain, name = task.split("_", 1)
-    dm = suite.load(domain, name, task_kwargs={"random": 3})
+    dm = suite.load(*split_task_name(task), task_kwargs={"random": 3})
     dm.reset()
     state = env.from_dm_control(dm.physics)
     rng = np.random.default_rng(0)
@@ -225,3 +225,37 @@ def test_finger_reset_is_collision_free_and_spinning_pays(envs):
     s1, r, _ = j.step(state, jnp.asarray(a))
     assert r_dm == 2.0 and float(r) == 2.0
     np.testing.assert_allclose(np.asarray(s1.data.qvel), dm.physics.data.qvel, atol=1e-4)
+
+
+def test_ball_in_cup_reset_is_penetration_free_and_the_cup_pays(envs):
+    """BallInCup.initialize_episode: the ball drawn in x ~ U(-.2, .2), z ~ U(.2, .5) (cup at rest) until nothing
+    penetrates; the sparse reward is 1 per env step with the ball in the cup, as dm-control's."""
+    import mujoco
+    from dm_control import suite
+
+    ensure_gl_backend()
+    j = envs["ball_in_cup_catch"]
+    env, mm = j.env, j.env.mj_model
+    assert env.n_sub_steps == 10 and env.action_repeat == 4 and env.action_dim == 2
+    states = j.vreset(jax.random.split(jax.random.key(9), N_WORLDS))
+    q = np.asarray(states.data.qpos, np.float64)
+    (ix, iz), cup = env.ball_qpos, [0, 1]
+    np.testing.assert_array_equal(q[:, cup], 0.0)
+    assert -0.2 <= q[:, ix].min() and q[:, ix].max() <= 0.2 and q[:, ix].std() > 0.08
+    assert 0.2 <= q[:, iz].min() and q[:, iz].max() <= 0.5 and q[:, iz].std() > 0.06
+    data = mujoco.MjData(mm)
+    for k in range(0, N_WORLDS, 8):
+        data.qpos[:] = q[k]
+        mujoco.mj_forward(mm, data)
+        assert data.ncon == 0, k
+    dm = suite.load("ball_in_cup", "catch", task_kwargs={"random": 1})
+    dm.reset()
+    dm.physics.named.data.qpos[["ball_x", "ball_z"]] = [0.0, 0.35]  # resting in the cup, on its bottom
+    dm.physics.named.data.qvel[:] = 0.0
+    dm.physics.forward()
+    state = env.from_dm_control(dm.physics)
+    a = np.zeros(env.action_dim, np.float32)
+    r_dm = sum(dm.step(a).reward for _ in range(env.action_repeat))
+    s1, r, _ = j.step(state, jnp.asarray(a))
+    assert r_dm == 4.0 and float(r) == 4.0
+    np.testing.assert_allclose(np.asarray(s1.data.qpos), dm.physics.data.qpos, atol=1e-4)

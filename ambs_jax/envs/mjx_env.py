@@ -19,8 +19,8 @@ Everything is a pure function of an immutable `EnvState`; batch worlds with ``ja
     states = jax.jit(jax.vmap(env.auto_reset))(states, done, keys)             # finished worlds start over
 
 Pixels are not here yet: they come from MJX's ray tracer (``mjx.create_render_context`` / ``render``), which
-needs the Warp package (issue 11's next part). Tasks so far: cartpole_swingup, cheetah_run, walker_walk,
-reacher_easy, finger_spin (not yet: ball_in_cup_catch).
+needs the Warp package (issue 11's next part). Tasks: the paper's six (cartpole_swingup, cheetah_run, walker_walk,
+reacher_easy, finger_spin, ball_in_cup_catch; its string is a spatial tendon, which MJX simulates).
 """
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ambs_jax.envs.dmc import ACTION_REPEAT, DEFAULT_ACTION_REPEAT, SUITE_EPISODE_SIM_STEPS
+from ambs_jax.envs.dmc import ACTION_REPEAT, DEFAULT_ACTION_REPEAT, SUITE_EPISODE_SIM_STEPS, split_task_name
 
 SIGMOIDS = ("gaussian", "hyperbolic", "long_tail", "reciprocal", "cosine", "linear", "quadratic", "tanh_squared")
 
@@ -246,16 +246,16 @@ def _finger_spin_edits(mm):
     mm.dof_damping[mm.jnt_dofadr[hinge]] = 0.03
 
 
-def _finger_reset(env: "MJXEnv", d, key):
-    """dm-control's _set_random_joint_angles: randomize_limited_and_rotational_joints, redrawn until the
-    forward pass finds no contact (at most 1,000 draws, as dm-control, which then raises; here the last draw
-    stays)."""
+def _redraw_until_contact_free(env: "MJXEnv", draw_qpos, d, key, max_attempts: int):
+    """`draw_qpos(d, key)` -> data, redrawn until the collision pass finds no contact (penetration), at most
+    `max_attempts` draws (the last one stays). dm-control's tasks loop the same way on `ncon > 0` after a forward
+    pass; only the kinematics and the collision pass decide it, so only those run here."""
     from mujoco import mjx
 
     m = env.model
 
-    def draw(k):  # the contacts need only the kinematics and the collision pass, not a whole forward
-        dd = _randomize_limited_and_rotational(env, d, k)
+    def draw(k):
+        dd = draw_qpos(d, k)
         return dd, jnp.any(_jax_field(mjx.collision(m, mjx.kinematics(m, dd)), "contact").dist < 0)
 
     def body(carry):
@@ -266,14 +266,48 @@ def _finger_reset(env: "MJXEnv", d, key):
 
     k0, sub = jax.random.split(key)
     d0, bad0 = draw(sub)
-    _, dd, _, _ = jax.lax.while_loop(lambda c: c[3] & (c[2] < FINGER_MAX_ATTEMPTS), body,
-                                     (k0, d0, jnp.int32(1), bad0))
+    _, dd, _, _ = jax.lax.while_loop(lambda c: c[3] & (c[2] < max_attempts), body, (k0, d0, jnp.int32(1), bad0))
     return dd
+
+
+def _finger_reset(env: "MJXEnv", d, key):
+    """dm-control's _set_random_joint_angles: randomize_limited_and_rotational_joints, redrawn until the
+    forward pass finds no contact (at most 1,000 draws, as dm-control, which then raises; here the last draw
+    stays)."""
+    return _redraw_until_contact_free(env, lambda dd, k: _randomize_limited_and_rotational(env, dd, k), d, key,
+                                      FINGER_MAX_ATTEMPTS)
 
 
 def _finger_spin_reward(env: "MJXEnv", d):
     """1 while the spinner turns at <= -15 rad/s (the hinge's joint velocity sensor), else 0."""
     return jnp.where(d.qvel[env.finger_hinge_dof] <= -FINGER_SPIN_VELOCITY, 1.0, 0.0).astype(jnp.float32)
+
+
+BALL_X_RANGE = (-0.2, 0.2)
+BALL_Z_RANGE = (0.2, 0.5)
+BALL_MAX_ATTEMPTS = 1000
+
+
+def _ball_in_cup_reset(env: "MJXEnv", d, key):
+    """BallInCup.initialize_episode: the ball's slide joints ball_x ~ U(-.2, .2), ball_z ~ U(.2, .5) (the cup at
+    qpos0), redrawn until nothing penetrates (dm-control loops without a bound; here at most 1,000 draws)."""
+    ix, iz = env.ball_qpos
+
+    def draw(dd, k):
+        kx, kz = jax.random.split(k)
+        x = jax.random.uniform(kx, (), dd.qpos.dtype, *BALL_X_RANGE)
+        z = jax.random.uniform(kz, (), dd.qpos.dtype, *BALL_Z_RANGE)
+        return dd.replace(qpos=dd.qpos.at[ix].set(x).at[iz].set(z))
+
+    return _redraw_until_contact_free(env, draw, d, key, BALL_MAX_ATTEMPTS)
+
+
+def _ball_in_cup_reward(env: "MJXEnv", d):
+    """1 while the ball's centre is inside the (invisible) target box in the cup's x-z plane, shrunk by the ball's
+    radius on every side (Physics.in_target), else 0."""
+    target_site, ball_body, half_size = env.ball_in_cup_geometry
+    gap = jnp.abs(d.site_xpos[target_site, jnp.array([0, 2])] - d.xpos[ball_body, jnp.array([0, 2])])
+    return jnp.all(gap < half_size).astype(jnp.float32)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -297,6 +331,7 @@ TASKS = {
                             sample_task_state=_reacher_target, world_model=_reacher_world,
                             model_edits=_reacher_easy_edits,
                             task_state_of=lambda mm: mm.geom_pos[_geom(mm, "target"), :2]),
+    "ball_in_cup_catch": TaskDef("ball_in_cup", _ball_in_cup_reset, _ball_in_cup_reward),
 }
 
 
@@ -321,8 +356,7 @@ def control_sub_steps(task: str) -> int:
     """Simulator steps per dm-control environment step (its control timestep / the model timestep)."""
     from dm_control import suite
 
-    domain, name = task.split("_", 1)
-    env = suite.load(domain, name)
+    env = suite.load(*split_task_name(task))
     return int(env._n_sub_steps)  # noqa: SLF001  (dm-control keeps it private; set by its control_timestep)
 
 
@@ -363,6 +397,13 @@ class MJXEnv:
         self.torso_body = max(0, mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_BODY, "torso"))
         hinge_joint = mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_JOINT, "hinge")
         self.finger_hinge_dof = int(mm.jnt_dofadr[hinge_joint]) if hinge_joint >= 0 else -1
+        if task == "ball_in_cup_catch":  # qpos of the ball's slides; the target site, ball body, in-target bound
+            jnt = lambda n: int(mm.jnt_qposadr[mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_JOINT, n)])  # noqa: E731
+            self.ball_qpos = (jnt("ball_x"), jnt("ball_z"))
+            site = mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_SITE, "target")
+            ball = mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_BODY, "ball")
+            self.ball_in_cup_geometry = (site, ball, jnp.asarray(mm.site_size[site, [0, 2]] - mm.geom_size[
+                _geom(mm, "ball"), 0], jnp.float32))
         # joints randomize_limited_and_rotational_joints draws, in its order (hinge / slide only here)
         hinge, slide = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
         rand = [(j, tuple(mm.jnt_range[j]) if mm.jnt_limited[j] else (-math.pi, math.pi)) for j in range(mm.njnt)
