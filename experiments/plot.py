@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -101,7 +102,7 @@ def main(argv=None) -> int:
         elif not a.startswith("--"):
             ordered.append(("run", a))
         i += 1
-    args = p.parse_args(args_list)
+    args = p.parse_intermixed_args(args_list)  # runs may follow a --label (one group per label)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -132,7 +133,8 @@ def main(argv=None) -> int:
             ax.set_ylabel("evaluation return" if col == "eval_return_mean" else col)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
-        fig.suptitle(args.title or ", ".join(sorted({Path(r).parent.name for _, rs in groups for r in rs})))
+        title = args.title or ", ".join(sorted({Path(r).parent.name for _, rs in groups for r in rs}))
+        fig.suptitle(textwrap.fill(title, width=int(55 * fig.get_figwidth() / 6.4)))  # long titles wrap, not clip
         fig.tight_layout()
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(args.out, dpi=120)

@@ -54,9 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     a("--freeze-conv", dest="freeze_conv", action="store_true", help="keep the conv trunk fixed (with --init-encoder)")
     a("--loss-form", choices=["official", "paper"],
       help="'official' = the released code's maths (default), 'paper' = the printed equations")
-    # not offered in --help until a learning run shows bf16 learns as float32 does (issue 6); the device scripts
-    # use it for that run
-    a("--conv-dtype", choices=["float32", "bfloat16"], help=argparse.SUPPRESS)
+    a("--conv-dtype", choices=["float32", "bfloat16"],
+      help="compute dtype of the conv trunk (params, heads, losses stay float32). bfloat16: 1.27x faster update on "
+           "an H100; it learned as float32 did on cartpole_swingup (3 seeds, 100K: results/README.md), the only "
+           "task checked so far. Default float32")
     a("--batch-size", type=int, help=f"batch size (default {d.batch_size})")
     a("--capacity", type=int, help=f"replay capacity in transitions (default {d.capacity:,}; capped at the run's "
                                    "agent steps)")
@@ -142,8 +143,8 @@ def main(argv=None) -> int:
             seeds = list(range(cfg.seed, cfg.seed + seeds)) if isinstance(seeds, int) else seeds
         cfg.validate()
         if cfg.learner.conv_dtype != "float32":
-            print(f"[run] warning: --conv-dtype {cfg.learner.conv_dtype} is experimental: no committed learning run "
-                  f"shows yet that it learns as float32 does (results/README.md)", file=sys.stderr, flush=True)
+            print(f"[run] note: --conv-dtype {cfg.learner.conv_dtype}: checked against float32 on cartpole_swingup only "
+                  f"(results/README.md); the published comparisons use float32", file=sys.stderr, flush=True)
         tri = {"auto": None, "on": True, "off": False}
         training.train(cfg, resume=resume, progress=ns.get("progress", True), stop_after=ns.get("stop_after"),
                        seeds=seeds, env_workers=tri[ns.get("env_workers", "auto")],

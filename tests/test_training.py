@@ -118,8 +118,8 @@ def test_cli_help_documents_flags(capsys):
     with pytest.raises(SystemExit):
         run.main(["--help"])
     out = capsys.readouterr().out
-    for flag in ("--task", "--seed", "--env-steps", "--loss-form", "--batch-size", "--capacity", "--log-dir",
-                 "--eval-every", "--resume"):
+    for flag in ("--task", "--seed", "--env-steps", "--loss-form", "--conv-dtype", "--batch-size", "--capacity",
+                 "--log-dir", "--eval-every", "--resume"):
         assert flag in out
 
 
@@ -128,6 +128,10 @@ def test_plot_makes_png(finished_run, tmp_path):
     out = tmp_path / "c.png"
     assert plot.main([str(d), str(d), "--label", "twice", "--reference", "10:DrQ", "--reference", "5",
                       "--out", str(out)]) == 0
+    # two groups, runs after a --label (the usage --help shows): one curve each
+    assert plot.parse_groups([("run", "a"), ("label", "A"), ("run", "b"), ("label", "B")]) == [
+        ("A", ["a"]), ("B", ["b"])]
+    assert plot.main([str(d), "--label", "one", str(d), "--label", "again", "--out", str(tmp_path / "g.png")]) == 0
     assert out.stat().st_size > 5000
     assert plot.parse_reference("759:DrQ 100K") == (759.0, "DrQ 100K") and plot.parse_reference("5") == (5.0, None)
     assert plot.main([str(d), "--metrics", "c,phi_d_norm", "--out", str(tmp_path / "m.png")]) == 0
