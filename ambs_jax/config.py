@@ -168,6 +168,9 @@ def to_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
 
 
+ENV_BACKENDS = ("dmc", "mjx")
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """One training run (SPEC §4). Budgets are in ENVIRONMENT (simulator) steps, as the papers state them;
@@ -209,6 +212,8 @@ class RunConfig:
     eval_background_source: str | None = None
     """evaluation clips (disjoint from training); None = the default for the training source"""
     allow_background_overlap: bool = False
+    env_backend: str = "dmc"
+    """dmc (dm-control, OpenGL; the paper's pictures) | mjx (MJX physics + Warp ray tracing on the device)"""
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
     def validate(self) -> "RunConfig":
@@ -223,6 +228,8 @@ class RunConfig:
             raise ValueError(f"action_repeat={self.action_repeat} must be >= 1")
         if self.background not in ("none", "video", "davis"):
             raise ValueError(f"background={self.background!r} must be one of none, video, davis")
+        if self.env_backend not in ENV_BACKENDS:
+            raise ValueError(f"env_backend={self.env_backend!r} must be one of {', '.join(ENV_BACKENDS)}")
         if self.seed_steps < 1:
             raise ValueError("seed_steps must be >= 1: the replay needs data before the first update")
         self.learner.validate()

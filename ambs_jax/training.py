@@ -191,16 +191,16 @@ def evaluate(states, pool, record: bool):
     n, e = obs.shape[:2]
     returns = np.zeros((n, e))
     done = np.zeros((n, e), bool)
-    frames = [[obs[k, 0, ..., -3:].copy()] for k in range(n)] if record else None
+    frames = [[np.array(obs[k, 0, ..., -3:])] for k in range(n)] if record else None
     while not done.all():
         actions = np.asarray(act_eval(states, obs))
-        r, d = pool.eval_step(obs, actions, ~done)
+        obs, r, d = pool.eval_step(obs, actions, ~done)
         returns += np.where(done, 0.0, r)
         done |= d
         if record:
             for k in range(n):
                 if not done[k, 0]:
-                    frames[k].append(obs[k, 0, ..., -3:].copy())
+                    frames[k].append(np.array(obs[k, 0, ..., -3:]))
     return returns, frames
 
 
@@ -238,6 +238,13 @@ def make_envs(cfg: RunConfig):
 def make_pool(cfgs, workers: bool | None = None):
     """The seeds' environments: one worker process per seed (default for several dm-control seeds: their
     rendering runs in parallel) or all in this process."""
+    if cfgs[0].env_backend == "mjx":  # all seeds' worlds simulated and rendered on the device, in this process
+        if workers:
+            raise ValueError("--env-workers on needs --env-backend dmc: the mjx backend steps every seed's worlds "
+                             "in one device call")
+        from ambs_jax.envs.mjx_pool import MJXPool
+
+        return MJXPool(cfgs)
     if workers is None:
         workers = len(cfgs) > 1 and not cfgs[0].task.startswith("synthetic")
     if workers:

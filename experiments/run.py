@@ -38,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
     a("--seed-update", choices=["unroll", "vmap"],
       help="how several seeds' updates share one call: unroll (default; each seed runs one-seed kernels) or "
            "vmap (one batched graph with grouped convolutions: slower, see results/README.md)")
+    a("--env-backend", choices=["dmc", "mjx"],
+      help="dmc (default: dm-control physics + OpenGL, the paper's pictures) or mjx (MJX physics + Warp ray "
+           "tracing, every world on the device, frames straight into the device replay; clean backgrounds; "
+           "needs pip install 'ambs_jax[mjx]'; README says how its pictures differ)")
     a("--env-workers", choices=["auto", "on", "off"],
       help="step each seed's environments in its own worker process (auto: on for several dm-control seeds)")
     a("--env-steps", type=int, help=f"total ENVIRONMENT steps (default {d.env_steps:,})")

@@ -79,13 +79,13 @@ class _Pool:
         return np.stack(self._call("eval_reset"))
 
     def eval_step(self, obs, actions, active):
-        """obs (N, E, ...) is updated in place where `active`; returns (rewards (N, E), dones (N, E))."""
+        """obs (N, E, ...) is updated in place where `active`; returns (obs, rewards (N, E), dones (N, E))."""
         out = self._call("eval_step", [(a, on) for a, on in zip(actions, active)])
         for k, (os_, _, _) in enumerate(out):
             for i, o in enumerate(os_):
                 if o is not None:
                     obs[k, i] = o
-        return np.stack([r for _, r, _ in out]), np.stack([d for _, _, d in out])
+        return obs, np.stack([r for _, r, _ in out]), np.stack([d for _, _, d in out])
 
     def get_rng_states(self) -> list:
         return self._call("get_rng_state")

@@ -1,0 +1,132 @@
+"""The MJX backend's environment pool: every seed's training world and evaluation worlds simulated (mjx_env) and
+ray-traced (mjx_render) on the device, frame stacks kept there, so pixels go from the renderer into the device
+replay buffer without visiting the host (`experiments.run --env-backend mjx`).
+
+It answers the same calls as `ambs_jax.envs.pool`'s pools (`spaces`, `reset`, `step`, `eval_reset`,
+`eval_step`, RNG state for resume), so `training.train` runs it unchanged, with two differences: observations are
+device arrays (uint8, (seeds, H, W, 3k), channels last, oldest frame first, as dm-control's), and only the
+rewards and done flags (a few bytes a step) come to the host. One world per seed trains (the released code's one
+environment); the `eval_episodes` evaluation worlds of every seed step together in one call.
+
+Every world of a pool starts its episodes together and all episodes last 1,000 env steps, as the loop needs.
+Randomness: seed s's training worlds draw their resets from jax.random.key(s), its evaluation worlds from
+key(s + 10,000) (the dm-control backend seeds its eval envs from seed + 10,000 + i too); each reset splits the
+key, and the keys are the RNG state a checkpoint keeps.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+EVAL_SEED_OFFSET = 10_000
+
+
+def _stack_of(frame, k: int):
+    """The frame stack at reset: `frame` (..., H, W, 3) repeated k times -> (..., H, W, 3k)."""
+    return jnp.concatenate([frame] * k, axis=-1)
+
+
+def _pushed(stack, frame):
+    return jnp.concatenate([stack[..., 3:], frame], axis=-1)
+
+
+@functools.lru_cache(maxsize=8)
+def programs(task: str, action_repeat: int | None, n_worlds: int, frame_stack: int, render):
+    """(env, renderer, reset, step) for `n_worlds` worlds of `task`, jitted; cached, so pools of the same shapes
+    (a resumed run, evaluation worlds as many as the training ones, tests) share one compilation.
+    reset(keys (n,)) -> (states, stacks (n, H, W, 3k) uint8); step(states, stacks, actions (n, A), live (n,)) ->
+    (states, stacks, rewards (n,), dones (n,)); worlds not `live` stay as they are and report done."""
+    from ambs_jax.envs import mjx_env
+    from ambs_jax.envs.mjx_render import MJXRenderer
+
+    env = mjx_env.MJXEnv(task, action_repeat)
+    renderer = MJXRenderer(env, n_worlds, render)
+
+    def reset(keys):
+        states = jax.vmap(env.reset)(keys)
+        return states, _stack_of(renderer(states), frame_stack)
+
+    def step(states, stacks, actions, live):
+        new, reward, done = jax.vmap(env.step)(states, actions)
+        keep = lambda a, b: jnp.where(live.reshape(live.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+        new = jax.tree_util.tree_map(keep, new, states)  # finished evaluation worlds stay as they are
+        stacks = keep(_pushed(stacks, renderer(new)), stacks)
+        return new, stacks, jnp.where(live, reward, 0.0), done | ~live
+
+    return env, renderer, jax.jit(reset), jax.jit(step)
+
+
+class MJXPool:
+    def __init__(self, cfgs, frame_stack: int = 3, render=None):
+        from ambs_jax.envs import mjx_env
+        from ambs_jax.envs.mjx_render import render_config, require_warp
+
+        cfg = cfgs[0]
+        if cfg.task not in mjx_env.TASKS:
+            raise ValueError(f"--env-backend mjx has no task {cfg.task!r}; it has {', '.join(mjx_env.TASKS)} "
+                             "(use --env-backend dmc for the others)")
+        if cfg.background != "none":
+            raise ValueError(f"--env-backend mjx renders clean backgrounds only, not --background {cfg.background}; "
+                             "use --env-backend dmc for distracting backgrounds")
+        require_warp()
+        self.n, self.e, self.k = len(cfgs), int(cfg.eval_episodes), int(frame_stack)
+        rc = render or render_config(cfg.task)
+        self.size = rc.size
+        self.env, _, *self._train_fns = programs(cfg.task, cfg.action_repeat, self.n, self.k, rc)
+        self._eval_fns = programs(cfg.task, cfg.action_repeat, self.n * self.e, self.k, rc)[2:]
+        self.keys = [[jax.random.key(c.seed), jax.random.key(c.seed + EVAL_SEED_OFFSET)] for c in cfgs]
+        self._train = self._eval = None  # (EnvState batch, frame stacks) / EnvState batch
+
+    def _draw(self, which: int, per_seed: int):
+        """Fresh reset keys (seeds * per_seed,) for the training (0) or evaluation (1) worlds; the seeds' keys
+        move on."""
+        out = []
+        for ks in self.keys:
+            ks[which], sub = jax.random.split(ks[which])
+            out.append(jax.random.split(sub, per_seed))
+        return jnp.concatenate(out)
+
+    # -- the pool interface (training.train) ----------------------------------------------------------------
+    def spaces(self):
+        return (self.env.action_repeat, (self.size, self.size, 3 * self.k), self.env.action_dim,
+                self.env.episode_agent_steps)
+
+    def reset(self):
+        states, stacks = self._train_fns[0](self._draw(0, 1))
+        self._train = (states, stacks)
+        return stacks
+
+    def step(self, actions):
+        states, stacks = self._train
+        live = jnp.ones((self.n,), bool)
+        states, stacks, reward, done = self._train_fns[1](states, stacks, jnp.asarray(actions, jnp.float32), live)
+        self._train = (states, stacks)
+        return stacks, np.asarray(reward, np.float64), np.asarray(done)
+
+    def eval_reset(self):
+        states, stacks = self._eval_fns[0](self._draw(1, self.e))
+        self._eval = states
+        return stacks.reshape((self.n, self.e) + stacks.shape[1:])
+
+    def eval_step(self, obs, actions, active):
+        """Step the active evaluation worlds; returns (obs (N, E, ...), rewards (N, E), dones (N, E))."""
+        m = self.n * self.e
+        flat = lambda x: jnp.asarray(x).reshape((m,) + jnp.shape(x)[2:])  # noqa: E731
+        states, stacks, reward, done = self._eval_fns[1](self._eval, flat(obs), flat(actions).astype(jnp.float32),
+                                                         flat(active))
+        self._eval = states
+        shape = (self.n, self.e)
+        return (stacks.reshape(shape + stacks.shape[1:]), np.asarray(reward, np.float64).reshape(shape),
+                np.asarray(done).reshape(shape))
+
+    def get_rng_states(self) -> list:
+        return [[np.asarray(jax.random.key_data(k)).tolist() for k in ks] for ks in self.keys]
+
+    def set_rng_state(self, k: int, state) -> None:
+        self.keys[k] = [jax.random.wrap_key_data(jnp.asarray(s, jnp.uint32)) for s in state]
+
+    def close(self):
+        self._train = self._eval = None

@@ -1,0 +1,166 @@
+"""Pixels for the MJX backend: MJX's ray tracer (MuJoCo Warp) renders N worlds of `mjx_env.MJXEnv` in one call.
+
+The physics stays MJX's JAX implementation (`mjx_env`); the renderer needs only the poses of what it draws, so a
+world's JAX data is turned into the Warp data the ray tracer reads: geom and camera poses from MJX's kinematics and
+``camlight``, light poses computed here (MJX's JAX implementation leaves them out), everything else from a template.
+
+    env = MJXEnv("cheetah_run")
+    renderer = MJXRenderer(env, n_worlds=1024)              # one render context for exactly 1024 worlds
+    pixels = jax.jit(renderer)(states)                     # (1024, 84, 84, 3) uint8, camera 0, on the device
+
+Settings (chosen against dm-control's 84x84 OpenGL pictures, mean |difference| per pixel; `RenderConfig`):
+the skybox drawn (without it the background is black: 0.26 -> 0.017 for cheetah), shadows on, 3 x 3 rays per
+pixel (OpenGL multisamples its edges), and every texture box-filtered over 5 texels before it goes into the
+context: the ray tracer samples textures bilinearly without mipmaps, so the skybox's stars and the floor grid
+come out sharper than OpenGL's minified textures (cheetah 0.0108 -> 0.0083). reacher_easy is seen from above,
+where the ray tracer's specular highlight on the floor (which dm-control's OpenGL does not show) is the largest
+difference: its preset turns specular off (0.08 -> 0.037).
+
+What differs from dm-control's pictures: no reflections (the floor's `reflectance` is not ray-traced: the
+mirrored legs of cheetah / walker and cartpole's mirrored pole are missing), no tendons (ball_in_cup's string
+is not drawn), softer OpenGL edges. Needs the `warp-lang` package (``pip install 'ambs_jax[mjx]'``); on a
+machine without a GPU Warp runs on its CPU device.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+WARP_HINT = ("the mjx backend renders with MJX's Warp ray tracer, which needs the warp-lang package: "
+             "pip install 'ambs_jax[mjx]' (or pip install 'mujoco-mjx[warp]')")
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderConfig:
+    size: int = 84  # square frames, as dm-control's 84 x 84
+    camera: int = 0
+    samples_per_pixel: int = 3  # n x n rays per pixel (anti-aliasing)
+    shadows: bool = True
+    skybox: bool = True
+    specular: bool = True
+    texture_filter: int = 5  # box filter width in texels applied to every texture (1 = off)
+
+
+TASK_RENDER = {"reacher_easy": {"specular": False}}  # per-task presets (see the module docstring)
+
+
+def render_config(task: str, **overrides) -> RenderConfig:
+    return RenderConfig(**{**TASK_RENDER.get(task, {}), **overrides})
+
+
+def require_warp():
+    try:
+        import warp
+    except ImportError as e:
+        raise ImportError(WARP_HINT) from e
+    warp.config.quiet = True  # no start-up banner or per-kernel build lines in the run's output
+
+
+def filtered_textures(mj_model, width: int):
+    """A copy of `mj_model` whose textures are box-filtered over `width` texels (each skybox face on its own),
+    the stand-in for OpenGL's mipmapped minification. Only the renderer sees it; the physics never reads it."""
+    from scipy.ndimage import uniform_filter
+    import mujoco
+
+    m = copy.copy(mj_model)
+    if width <= 1:
+        return m
+    skybox = int(mujoco.mjtTexture.mjTEXTURE_SKYBOX)
+    for t in range(m.ntex):
+        h, w, c, adr = (int(m.tex_height[t]), int(m.tex_width[t]), int(m.tex_nchannel[t]), int(m.tex_adr[t]))
+        if adr < 0 or h * w == 0:
+            continue
+        img = m.tex_data[adr:adr + h * w * c].reshape(h, w, c).astype(np.float32)
+        faces = h // w if (int(m.tex_type[t]) == skybox and h % w == 0) else 1  # a cube's faces, stacked
+        parts = np.split(img, faces, axis=0)
+        out = np.concatenate([uniform_filter(p, size=(width, width, 1), mode="nearest") for p in parts], axis=0)
+        m.tex_data[adr:adr + h * w * c] = np.clip(np.rint(out), 0, 255).astype(np.uint8).ravel()
+    return m
+
+
+def light_poses(mj_model, d):
+    """World positions and unit directions of the model's lights, (nlight, 3) each, from a data whose kinematics
+    and subtree centres of mass are current (MuJoCo's camlight stage for lights, by each light's mode)."""
+    import mujoco
+
+    mm = mj_model
+    if mm.nlight == 0:
+        return jnp.zeros((0, 3), jnp.float32), jnp.zeros((0, 3), jnp.float32)
+    modes = mujoco.mjtCamLight
+    pos, dirs = [], []
+    for i in range(mm.nlight):
+        b, mode, target = int(mm.light_bodyid[i]), int(mm.light_mode[i]), int(mm.light_targetbodyid[i])
+        rot = d.xmat[b]
+        fixed_pos = d.xpos[b] + rot @ jnp.asarray(mm.light_pos[i], jnp.float32)
+        if mode == int(modes.mjCAMLIGHT_TRACK):  # follows the body's position, keeps its world offset
+            p, u = d.xpos[b] + jnp.asarray(mm.light_pos0[i], jnp.float32), jnp.asarray(mm.light_dir0[i], jnp.float32)
+        elif mode == int(modes.mjCAMLIGHT_TRACKCOM):  # follows the subtree's centre of mass
+            p = d.subtree_com[b] + jnp.asarray(mm.light_poscom0[i], jnp.float32)
+            u = jnp.asarray(mm.light_dir0[i], jnp.float32)
+        elif mode in (int(modes.mjCAMLIGHT_TARGETBODY), int(modes.mjCAMLIGHT_TARGETBODYCOM)) and target >= 0:
+            aim = d.subtree_com[target] if mode == int(modes.mjCAMLIGHT_TARGETBODYCOM) else d.xpos[target]
+            p, u = fixed_pos, aim - fixed_pos
+        else:  # fixed in its body's frame
+            p, u = fixed_pos, rot @ jnp.asarray(mm.light_dir[i], jnp.float32)
+        pos.append(p)
+        dirs.append(u / jnp.maximum(jnp.linalg.norm(u), 1e-12))
+    return jnp.stack(pos).astype(jnp.float32), jnp.stack(dirs).astype(jnp.float32)
+
+
+_CONTEXTS = []  # every render context made in this process, kept alive (see MJXRenderer)
+
+
+class MJXRenderer:
+    """Renders a batch of exactly `n_worlds` MJX worlds (an `mjx_env.EnvState` with a leading world axis) to
+    (n_worlds, size, size, 3) uint8 RGB from `config.camera`. Call it inside jit; it is a pure function of the
+    states (the render context is fixed at construction).
+
+    The compiled program finds its Warp render context through a registry when it runs, asynchronously: a
+    context freed before then fails the call ("FFI callback error: KeyError"), so every context made here is
+    kept for the life of the process (one per pool in practice)."""
+
+    def __init__(self, env, n_worlds: int, config: RenderConfig | None = None):
+        require_warp()
+        from mujoco import mjx
+
+        self.env, self.n_worlds = env, int(n_worlds)
+        self.config = cfg = config or render_config(env.task)
+        if not 0 <= cfg.camera < env.mj_model.ncam:
+            raise ValueError(f"camera {cfg.camera} does not exist: {env.task} has {env.mj_model.ncam} cameras")
+        self.mj_model = filtered_textures(env.mj_model, cfg.texture_filter)
+        self.model = mjx.put_model(self.mj_model, impl="warp")
+        self.template = mjx.make_data(self.mj_model, impl="warp")
+        self.context = mjx.create_render_context(
+            self.mj_model, nworld=self.n_worlds, cam_res=(cfg.size, cfg.size), render_rgb=True, render_depth=False,
+            cam_active=[cfg.camera], render_skybox=cfg.skybox, use_shadows=cfg.shadows,
+            samples_per_pixel=cfg.samples_per_pixel, enable_specular=cfg.specular)
+        _CONTEXTS.append(self.context)
+
+    def _warp_data(self, d):
+        """One world's Warp data: the template with the poses the ray tracer reads, from JAX data `d` whose
+        position stage is current (mjx_env keeps it so after every step)."""
+        from mujoco import mjx
+
+        d = mjx.camlight(self.env.model, d)
+        lx, ld = light_poses(self.mj_model, d)
+        w = self.template.replace(geom_xpos=d.geom_xpos, geom_xmat=d.geom_xmat, cam_xpos=d.cam_xpos,
+                                  cam_xmat=d.cam_xmat)
+        return w.tree_replace({"_impl.light_xpos": lx, "_impl.light_xdir": ld})
+
+    def __call__(self, states) -> jax.Array:
+        from mujoco import mjx
+
+        n = states.t.shape[0] if states.t.ndim else None
+        if n != self.n_worlds:
+            raise ValueError(f"this renderer was built for {self.n_worlds} worlds, got a batch of {n}")
+        ctx = self.context.pytree()
+        w = jax.vmap(self._warp_data)(states.data)
+        w = jax.vmap(mjx.refit_bvh, in_axes=(None, 0, None))(self.model, w, ctx)
+        rgb, _, _ = jax.vmap(mjx.render, in_axes=(None, 0, None))(self.model, w, ctx)
+        img = mjx.get_rgb(ctx, 0, rgb)  # (N, H, W, 3) float32 in [0, 1]
+        return jnp.clip(jnp.round(img * 255.0), 0, 255).astype(jnp.uint8).reshape(
+            self.n_worlds, self.config.size, self.config.size, 3)
