@@ -18,9 +18,9 @@ Everything is a pure function of an immutable `EnvState`; batch worlds with ``ja
     states, reward, done = jax.jit(jax.vmap(env.step))(states, actions)        # (4096,) each
     states = jax.jit(jax.vmap(env.auto_reset))(states, done, keys)             # finished worlds start over
 
-Pixels are not here yet: they come from MJX's ray tracer (``mjx.create_render_context`` / ``render``), which
-needs the Warp package (issue 11's next part). Tasks: the paper's six (cartpole_swingup, cheetah_run, walker_walk,
-reacher_easy, finger_spin, ball_in_cup_catch; its string is a spatial tendon, which MJX simulates).
+Pixels come from MJX's ray tracer (`ambs_jax.envs.mjx_render`), and `ambs_jax.envs.mjx_pool` makes both a
+training env pool (`experiments.run --env-backend mjx`). Tasks: the paper's six (cartpole_swingup, cheetah_run,
+walker_walk, reacher_easy, finger_spin, ball_in_cup_catch; its string is a spatial tendon, which MJX simulates).
 """
 from __future__ import annotations
 
