@@ -36,6 +36,29 @@ def envs():
     return {t: Jitted(t) for t in HORIZON}
 
 
+def _contact_free(mm, qpos) -> bool:
+    """No contact in MuJoCo's own forward pass at any of these (every 8th) reset positions."""
+    import mujoco
+
+    data = mujoco.MjData(mm)
+    for k in range(0, len(qpos), 8):
+        data.qpos[:] = qpos[k]
+        mujoco.mj_forward(mm, data)
+        if data.ncon:
+            return False
+    return True
+
+
+def _zero_action_step(j, dm):
+    """One agent step with zero action in dm-control and, from its state, in MJX: (dm reward, MJX state, reward)."""
+    env = j.env
+    state = env.from_dm_control(dm.physics)
+    a = np.zeros(env.action_dim, np.float32)
+    r_dm = sum(dm.step(a).reward for _ in range(env.action_repeat))
+    s1, r, _ = j.step(state, jnp.asarray(a))
+    return r_dm, s1, r
+
+
 def test_tolerance_matches_dm_control():
     from dm_control.utils import rewards
 
@@ -64,7 +87,6 @@ def test_unknown_task_is_refused():
 def test_random_action_rollout_matches_dm_control(task, envs):
     """From dm-control's own reset state, the same random actions: qpos within 1e-4, summed rewards within 1e-5."""
     from dm_control import suite
-    from mujoco import mjx
 
     ensure_gl_backend()
     env, step = envs[task].env, envs[task].step
@@ -189,18 +211,14 @@ def test_reacher_target_is_world_state_and_touching_it_pays(envs):
     finger = dm.physics.named.data.geom_xpos["finger", :2].copy()
     dm.physics.named.model.geom_pos["target", :2] = finger
     dm.physics.forward()
-    state = env.from_dm_control(dm.physics)
-    np.testing.assert_allclose(np.asarray(state.task_state), finger, atol=1e-6)
-    a = np.zeros(env.action_dim, np.float32)
-    r_dm = sum(dm.step(a).reward for _ in range(env.action_repeat))
-    _, r, _ = j.step(state, jnp.asarray(a))
+    np.testing.assert_allclose(np.asarray(env.from_dm_control(dm.physics).task_state), finger, atol=1e-6)
+    r_dm, _, r = _zero_action_step(j, dm)
     assert r_dm == env.action_repeat and float(r) == pytest.approx(r_dm)
 
 
 def test_finger_reset_is_collision_free_and_spinning_pays(envs):
     """_set_random_joint_angles redraws until no contact: every reset world has none in MuJoCo's own forward
     pass; the reward is 1 per env step while the hinge turns at <= -15 rad/s, as dm-control's."""
-    import mujoco
     from dm_control import suite
 
     ensure_gl_backend()
@@ -209,20 +227,13 @@ def test_finger_reset_is_collision_free_and_spinning_pays(envs):
     assert env.n_sub_steps == 2 and env.action_repeat == 2
     states = j.vreset(jax.random.split(jax.random.key(8), N_WORLDS))
     q = np.asarray(states.data.qpos, np.float64)
-    data = mujoco.MjData(mm)
-    for k in range(0, N_WORLDS, 8):
-        data.qpos[:] = q[k]
-        mujoco.mj_forward(mm, data)
-        assert data.ncon == 0, k
+    assert _contact_free(mm, q)
     assert q[:, env.finger_hinge_dof].std() > 1.5  # the spinner's unlimited hinge is drawn in [-pi, pi]
     dm = suite.load("finger", "spin", task_kwargs={"random": 4})
     dm.reset()
     dm.physics.named.data.qvel["hinge"] = -20.0
     dm.physics.forward()
-    state = env.from_dm_control(dm.physics)
-    a = np.zeros(env.action_dim, np.float32)
-    r_dm = sum(dm.step(a).reward for _ in range(env.action_repeat))
-    s1, r, _ = j.step(state, jnp.asarray(a))
+    r_dm, s1, r = _zero_action_step(j, dm)
     assert r_dm == 2.0 and float(r) == 2.0
     np.testing.assert_allclose(np.asarray(s1.data.qvel), dm.physics.data.qvel, atol=1e-4)
 
@@ -230,7 +241,6 @@ def test_finger_reset_is_collision_free_and_spinning_pays(envs):
 def test_ball_in_cup_reset_is_penetration_free_and_the_cup_pays(envs):
     """BallInCup.initialize_episode: the ball drawn in x ~ U(-.2, .2), z ~ U(.2, .5) (cup at rest) until nothing
     penetrates; the sparse reward is 1 per env step with the ball in the cup, as dm-control's."""
-    import mujoco
     from dm_control import suite
 
     ensure_gl_backend()
@@ -243,19 +253,12 @@ def test_ball_in_cup_reset_is_penetration_free_and_the_cup_pays(envs):
     np.testing.assert_array_equal(q[:, cup], 0.0)
     assert -0.2 <= q[:, ix].min() and q[:, ix].max() <= 0.2 and q[:, ix].std() > 0.08
     assert 0.2 <= q[:, iz].min() and q[:, iz].max() <= 0.5 and q[:, iz].std() > 0.06
-    data = mujoco.MjData(mm)
-    for k in range(0, N_WORLDS, 8):
-        data.qpos[:] = q[k]
-        mujoco.mj_forward(mm, data)
-        assert data.ncon == 0, k
+    assert _contact_free(mm, q)
     dm = suite.load("ball_in_cup", "catch", task_kwargs={"random": 1})
     dm.reset()
     dm.physics.named.data.qpos[["ball_x", "ball_z"]] = [0.0, 0.35]  # resting in the cup, on its bottom
     dm.physics.named.data.qvel[:] = 0.0
     dm.physics.forward()
-    state = env.from_dm_control(dm.physics)
-    a = np.zeros(env.action_dim, np.float32)
-    r_dm = sum(dm.step(a).reward for _ in range(env.action_repeat))
-    s1, r, _ = j.step(state, jnp.asarray(a))
+    r_dm, s1, r = _zero_action_step(j, dm)
     assert r_dm == 4.0 and float(r) == 4.0
     np.testing.assert_allclose(np.asarray(s1.data.qpos), dm.physics.data.qpos, atol=1e-4)

@@ -33,7 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ambs_jax.envs.dmc import ACTION_REPEAT, DEFAULT_ACTION_REPEAT, SUITE_EPISODE_SIM_STEPS, split_task_name
+from ambs_jax.envs.dmc import (ACTION_REPEAT, DEFAULT_ACTION_REPEAT, SUITE_EPISODE_SIM_STEPS, ensure_gl_backend,
+                               split_task_name)
 
 SIGMOIDS = ("gaussian", "hyperbolic", "long_tail", "reciprocal", "cosine", "linear", "quadratic", "tanh_squared")
 
@@ -339,6 +340,7 @@ def load_model(task: str):
     """dm-control's MjModel of `task`, energy flag cleared (MJX refuses it; it never enters the dynamics)."""
     import importlib
 
+    ensure_gl_backend()  # dm-control reads MUJOCO_GL when first imported: choose it before mujoco / dm_control come in
     import mujoco
 
     if task not in TASKS:
@@ -373,6 +375,7 @@ class MJXEnv:
     """N-world-ready MJX version of a dm-control task (pure `reset` / `step` / `auto_reset`; vmap for N)."""
 
     def __init__(self, task: str, action_repeat: int | None = None):
+        ensure_gl_backend()  # before the first mujoco import (see load_model)
         from mujoco import mjx
 
         self.task = task

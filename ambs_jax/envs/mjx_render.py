@@ -57,7 +57,11 @@ def require_warp():
         import warp
     except ImportError as e:
         raise ImportError(WARP_HINT) from e
-    warp.config.quiet = True  # no start-up banner or per-kernel build lines in the run's output
+    # no start-up banner or per-kernel build lines in the run's output (warp >= 1.10: log_level; before: quiet)
+    if hasattr(warp, "LOG_WARNING"):
+        warp.config.log_level = max(getattr(warp.config, "log_level", 0), warp.LOG_WARNING)
+    else:
+        warp.config.quiet = True
 
 
 def filtered_textures(mj_model, width: int):

@@ -1,0 +1,121 @@
+"""Agent steps per second of the mjx backend's environment alone: N worlds stepped (MJX physics, the task's action
+repeat) and ray-traced (84x84, camera 0, the frame stack pushed) in one jitted call, for each task and N.
+
+    python -m experiments.bench_env --tasks cheetah_run,walker_walk --worlds 1024,4096,8192 --out results/env_<card>.json
+
+The programs are the ones `--env-backend mjx` trains with (`ambs_jax.envs.mjx_pool.programs`). Timing: after one
+compiling call and --warmup more, the median over --windows windows of --iters back-to-back calls, blocked at
+each window's end. Also prints dm-control's one-env rate for the same task when --dmc is given (rendering with
+this machine's GL backend).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from ambs_jax.envs.mjx_pool import programs
+    from ambs_jax.envs.mjx_render import render_config
+
+    t0 = time.perf_counter()
+    env, _, reset, step = programs(task, None, n, 3, render_config(task))
+    states, stacks = reset(jax.random.split(jax.random.key(0), n))
+    jax.block_until_ready(stacks)
+    t_reset = time.perf_counter() - t0
+    actions = jax.random.uniform(jax.random.key(1), (n, env.action_dim), jnp.float32, -1.0, 1.0)
+    live = jnp.ones((n,), bool)
+    t0 = time.perf_counter()
+    states, stacks, r, d = step(states, stacks, actions, live)
+    jax.block_until_ready(stacks)
+    t_first = time.perf_counter() - t0
+    for _ in range(warmup):
+        states, stacks, r, d = step(states, stacks, actions, live)
+    jax.block_until_ready(stacks)
+    per_call = []
+    for _ in range(windows):
+        t0 = time.perf_counter()
+        for _ in range(iters):
+            states, stacks, r, d = step(states, stacks, actions, live)
+        jax.block_until_ready(stacks)
+        per_call.append((time.perf_counter() - t0) / iters)
+    ms = 1e3 * float(np.median(per_call))
+    return {"task": task, "worlds": n, "action_repeat": env.action_repeat, "ms_per_call": ms,
+            "agent_steps_per_s": n / (ms / 1e3), "env_steps_per_s": n * env.action_repeat / (ms / 1e3),
+            "reset_compile_and_run_s": t_reset, "step_first_call_s": t_first,
+            "window_ms_per_call": [1e3 * x for x in per_call]}
+
+
+def time_dmc(task: str, steps: int) -> dict:
+    from ambs_jax.envs import make_env
+
+    env = make_env(task, seed=0)
+    env.reset()
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, done = env.step(rng.uniform(-1, 1, env.action_dim).astype(np.float32))
+        if done:
+            env.reset()
+    dt = time.perf_counter() - t0
+    env.close()
+    return {"task": task, "agent_steps_per_s": steps / dt, "action_repeat": env.action_repeat}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.bench_env", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", default="cartpole_swingup,finger_spin,cheetah_run,walker_walk,reacher_easy,"
+                                      "ball_in_cup_catch", help="comma-separated mjx tasks (default: the six)")
+    p.add_argument("--worlds", default="1024,4096,8192", help="comma-separated world counts (default 1024,4096,8192)")
+    p.add_argument("--iters", type=int, default=10, help="calls per timing window (default 10)")
+    p.add_argument("--windows", type=int, default=3, help="timing windows; the median is reported (default 3)")
+    p.add_argument("--warmup", type=int, default=2, help="untimed calls after the compiling one (default 2)")
+    p.add_argument("--dmc", type=int, default=0, metavar="STEPS",
+                   help="also time one dm-control env for STEPS agent steps per task (default 0: no)")
+    p.add_argument("--out", default=None, help="JSON file to write (default: print only)")
+    args = p.parse_args(argv)
+    import jax
+
+    from ambs_jax.envs import ensure_gl_backend
+    from ambs_jax.envs.mjx_render import require_warp
+
+    ensure_gl_backend()
+    try:
+        require_warp()
+    except ImportError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    worlds = [int(x) for x in args.worlds.split(",") if x.strip()]
+    dev = jax.devices()[0]
+    record = {"device_kind": dev.device_kind, "platform": dev.platform, "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+              "command": "python -m experiments.bench_env " + " ".join(argv if argv is not None else sys.argv[1:]),
+              "versions": {"jax": jax.__version__}, "mjx": [], "dmc": []}
+    for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
+        for n in worlds:
+            r = time_mjx(task, n, args.iters, args.windows, args.warmup)
+            record["mjx"].append(r)
+            print(f"[env] {task:>18s} mjx {n:>6d} worlds: {r['ms_per_call']:9.2f} ms per call = "
+                  f"{r['agent_steps_per_s']:12,.0f} agent steps/s (first call {r['step_first_call_s']:.1f} s)",
+                  flush=True)
+        if args.dmc:
+            r = time_dmc(task, args.dmc)
+            record["dmc"].append(r)
+            print(f"[env] {task:>18s} dm-control, 1 env: {r['agent_steps_per_s']:,.0f} agent steps/s", flush=True)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(record, indent=2))
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
