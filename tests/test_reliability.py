@@ -192,7 +192,9 @@ def test_sigterm_checkpoints_exits_cleanly_and_resumes(tmp_path, driver):
     steps = train["env_step"]
     assert list(steps[:len(rows_at_stop)]) == rows_at_stop  # the rows before the stop are kept as they were
     assert np.all(np.diff(steps) > 0) and steps[-1] <= 200  # no duplicates, in order
-    after = steps > 2 * stopped_at
+    # the episodes written after the resume that lie past the seed phase (agent step 40 = env step 80) all updated;
+    # a stop at the periodic checkpoint (agent step 20) resumes into the seed phase's second episode, which did not
+    after = steps > 2 * max(stopped_at, cfg.seed_steps)
     assert after.any() and np.all(train["n_updates"][after] > 0)
     for col in LOSSES:
         assert np.all(np.isfinite(train[col][after])), col
