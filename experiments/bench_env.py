@@ -86,13 +86,11 @@ def main(argv=None) -> int:
     import jax
 
     from ambs_jax.envs import ensure_gl_backend
-    from ambs_jax.envs.mjx_render import require_warp
+    from ambs_jax.envs.mjx_render import warp_error
 
     ensure_gl_backend()
-    try:
-        require_warp()
-    except ImportError as e:
-        print(f"error: {e}", file=sys.stderr)
+    if missing := warp_error():
+        print(f"error: {missing}", file=sys.stderr)
         return 2
     worlds = [int(x) for x in args.worlds.split(",") if x.strip()]
     dev = jax.devices()[0]

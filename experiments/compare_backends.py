@@ -52,13 +52,11 @@ def main(argv=None) -> int:
     p.add_argument("--size", type=int, default=84, help="frame size in pixels (default 84, the agents' input)")
     args = p.parse_args(argv)
     from ambs_jax.envs import ensure_gl_backend
-    from ambs_jax.envs.mjx_render import require_warp
+    from ambs_jax.envs.mjx_render import warp_error
 
     ensure_gl_backend()
-    try:
-        require_warp()
-    except ImportError as e:
-        print(f"error: {e}", file=sys.stderr)
+    if missing := warp_error():
+        print(f"error: {missing}", file=sys.stderr)
         return 2
     import matplotlib
 
@@ -68,9 +66,11 @@ def main(argv=None) -> int:
     from ambs_jax.envs import mjx_env
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    unknown = [t for t in tasks if t not in mjx_env.TASKS]
-    if unknown:
-        print(f"error: the mjx backend has no task {unknown[0]!r}; it has {', '.join(mjx_env.TASKS)}", file=sys.stderr)
+    try:
+        for t in tasks:
+            mjx_env.check_task(t)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
     record = {"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": "python -m experiments.compare_backends "
               + " ".join(argv if argv is not None else sys.argv[1:]), "seed": args.seed, "steps": args.steps,

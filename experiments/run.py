@@ -20,7 +20,7 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ambs_jax.config import RunConfig
+    from ambs_jax.config import ENV_BACKENDS, RunConfig
 
     d = RunConfig()
     p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     a("--seed-update", choices=["unroll", "vmap"],
       help="how several seeds' updates share one call: unroll (default; each seed runs one-seed kernels) or "
            "vmap (one batched graph with grouped convolutions: slower, see results/README.md)")
-    a("--env-backend", choices=["dmc", "mjx"],
+    a("--env-backend", choices=ENV_BACKENDS,
       help="dmc (default: dm-control physics + OpenGL, the paper's pictures) or mjx (MJX physics + Warp ray "
            "tracing, every world on the device, frames straight into the device replay; clean backgrounds; "
            "needs pip install 'ambs_jax[mjx]'; README says how its pictures differ)")

@@ -336,6 +336,13 @@ TASKS = {
 }
 
 
+def check_task(task: str) -> None:
+    """ValueError naming the tasks this backend has (and the way out) unless `task` is one of them."""
+    if task not in TASKS:
+        raise ValueError(f"the mjx backend has no task {task!r} yet; it has {', '.join(sorted(TASKS))} "
+                         "(--env-backend dmc runs the others)")
+
+
 def load_model(task: str):
     """dm-control's MjModel of `task`, energy flag cleared (MJX refuses it; it never enters the dynamics)."""
     import importlib
@@ -343,8 +350,7 @@ def load_model(task: str):
     ensure_gl_backend()  # dm-control reads MUJOCO_GL when first imported: choose it before mujoco / dm_control come in
     import mujoco
 
-    if task not in TASKS:
-        raise ValueError(f"the mjx backend has no task {task!r} yet; it has {', '.join(sorted(TASKS))}")
+    check_task(task)
     module = importlib.import_module(f"dm_control.suite.{TASKS[task].domain}")
     xml, assets = module.get_model_and_assets(**TASKS[task].model_kwargs)
     model = mujoco.MjModel.from_xml_string(xml.decode() if isinstance(xml, bytes) else xml, assets)

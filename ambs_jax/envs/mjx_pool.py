@@ -65,9 +65,7 @@ class MJXPool:
         from ambs_jax.envs.mjx_render import render_config, require_warp
 
         cfg = cfgs[0]
-        if cfg.task not in mjx_env.TASKS:
-            raise ValueError(f"--env-backend mjx has no task {cfg.task!r}; it has {', '.join(mjx_env.TASKS)} "
-                             "(use --env-backend dmc for the others)")
+        mjx_env.check_task(cfg.task)
         if cfg.background != "none":
             raise ValueError(f"--env-backend mjx renders clean backgrounds only, not --background {cfg.background}; "
                              "use --env-backend dmc for distracting backgrounds")
@@ -79,6 +77,7 @@ class MJXPool:
         self._eval_fns = programs(cfg.task, cfg.action_repeat, self.n * self.e, self.k, rc)[2:]
         self.keys = [[jax.random.key(c.seed), jax.random.key(c.seed + EVAL_SEED_OFFSET)] for c in cfgs]
         self._train = self._eval = None  # (EnvState batch, frame stacks) / EnvState batch
+        self._all_live = jnp.ones((self.n,), bool)  # the training worlds always step
 
     def _draw(self, which: int, per_seed: int):
         """Fresh reset keys (seeds * per_seed,) for the training (0) or evaluation (1) worlds; the seeds' keys
@@ -101,8 +100,8 @@ class MJXPool:
 
     def step(self, actions):
         states, stacks = self._train
-        live = jnp.ones((self.n,), bool)
-        states, stacks, reward, done = self._train_fns[1](states, stacks, jnp.asarray(actions, jnp.float32), live)
+        states, stacks, reward, done = self._train_fns[1](states, stacks, jnp.asarray(actions, jnp.float32),
+                                                          self._all_live)
         self._train = (states, stacks)
         return stacks, np.asarray(reward, np.float64), np.asarray(done)
 

@@ -64,6 +64,15 @@ def require_warp():
         warp.config.quiet = True
 
 
+def warp_error() -> str | None:
+    """None when the renderer can run, else the message saying how to install it (for command-line tools)."""
+    try:
+        require_warp()
+    except ImportError as e:
+        return str(e)
+    return None
+
+
 def filtered_textures(mj_model, width: int):
     """A copy of `mj_model` whose textures are box-filtered over `width` texels (each skybox face on its own),
     the stand-in for OpenGL's mipmapped minification. Only the renderer sees it; the physics never reads it."""
