@@ -81,7 +81,13 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=2, help="untimed calls after the compiling one (default 2)")
     p.add_argument("--dmc", type=int, default=0, metavar="STEPS",
                    help="also time one dm-control env for STEPS agent steps per task (default 0: no)")
-    p.add_argument("--out", default=None, help="JSON file to write (default: print only)")
+    p.add_argument("--out", default=None, help="JSON file to write, rewritten after every measurement (default: print only)")
+    p.add_argument("--budget-s", type=float, default=None,
+                   help="start no new measurement after this many seconds (default: no limit); the JSON then "
+                        "lists what was measured and what was skipped")
+    p.add_argument("--worlds-first", action="store_true",
+                   help="loop over world counts outside tasks (every task at the first count before any at the "
+                        "second), so a --budget-s cut loses world counts rather than tasks")
     args = p.parse_args(argv)
     import jax
 
@@ -97,20 +103,38 @@ def main(argv=None) -> int:
     record = {"device_kind": dev.device_kind, "platform": dev.platform, "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
               "command": "python -m experiments.bench_env " + " ".join(argv if argv is not None else sys.argv[1:]),
               "versions": {"jax": jax.__version__}, "mjx": [], "dmc": []}
-    for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
-        for n in worlds:
-            r = time_mjx(task, n, args.iters, args.windows, args.warmup)
-            record["mjx"].append(r)
-            print(f"[env] {task:>18s} mjx {n:>6d} worlds: {r['ms_per_call']:9.2f} ms per call = "
-                  f"{r['agent_steps_per_s']:12,.0f} agent steps/s (first call {r['step_first_call_s']:.1f} s)",
-                  flush=True)
-        if args.dmc:
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    pairs = [(t, n) for n in worlds for t in tasks] if args.worlds_first else [(t, n) for t in tasks for n in worlds]
+    start = time.perf_counter()
+    record["skipped"] = []
+
+    def save():
+        if args.out:
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.out).write_text(json.dumps(record, indent=2))
+
+    for i, (task, n) in enumerate(pairs):
+        if args.budget_s is not None and time.perf_counter() - start > args.budget_s:
+            record["skipped"] = [{"task": t, "worlds": m} for t, m in pairs[i:]]
+            print(f"[env] --budget-s {args.budget_s:.0f} s spent: {len(pairs) - i} measurements skipped", flush=True)
+            break
+        r = time_mjx(task, n, args.iters, args.windows, args.warmup)
+        record["mjx"].append(r)
+        print(f"[env] {task:>18s} mjx {n:>6d} worlds: {r['ms_per_call']:9.2f} ms per call = "
+              f"{r['agent_steps_per_s']:12,.0f} agent steps/s (first call {r['step_first_call_s']:.1f} s, reset "
+              f"{r['reset_compile_and_run_s']:.1f} s)", flush=True)
+        save()
+    if args.dmc:
+        for task in tasks:
+            if args.budget_s is not None and time.perf_counter() - start > args.budget_s + 60:
+                break
             r = time_dmc(task, args.dmc)
             record["dmc"].append(r)
             print(f"[env] {task:>18s} dm-control, 1 env: {r['agent_steps_per_s']:,.0f} agent steps/s", flush=True)
+            save()
+    record["wall_s"] = time.perf_counter() - start
+    save()
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(record, indent=2))
         print(f"wrote {args.out}")
     return 0
 
