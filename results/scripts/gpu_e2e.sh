@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# End to end with N seeds in one process (issue 11): cheetah_run on the given backends (mjx; dmc = dm-control
+# worker processes), same card and call. 8,000 env steps each (one seed-phase episode, one with the catch-up
+# updates, then steady-state episodes, whose median frame rate timing.json reports). mjx needs the
+# warp-carrying set-up. usage: bash results/scripts/gpu_e2e.sh SEEDS LIMIT_S_PER_RUN "mjx dmc"
+set -u
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name --format=csv,noheader; date -u
+seeds=${1:-10}; lim=${2:-270}
+for b in ${3:-mjx dmc}; do
+  name=e2e${seeds}_$b
+  timeout -s TERM "$lim" python -m experiments.run --task cheetah_run --seeds "$seeds" --env-backend $b \
+    --env-steps 8000 --seed-steps 250 --eval-every 0 --eval-episodes 1 --checkpoint-every 0 --no-save-replay \
+    --no-video --log-dir /tmp/runs --run-name $name --no-progress 2>&1 | grep -v absl | tail -4
+  mkdir -p "$OUT/$name"
+  if [ "$seeds" = 1 ]; then dirs=/tmp/runs/$name; else dirs=$(ls -d /tmp/runs/$name/seed*); fi
+  for d in $dirs; do
+    k=$(basename $d); cp $d/train.csv "$OUT/$name/${k}_train.csv" 2>/dev/null; cp $d/timing.json "$OUT/$name/${k}_timing.json" 2>/dev/null
+  done
+  python - "$(echo $dirs | cut -d' ' -f1)/timing.json" "$b" <<'PY'
+import json, sys
+from pathlib import Path
+p = Path(sys.argv[1])
+if p.exists():
+    t = json.loads(p.read_text()); s = t["steady_state"]
+    print(f"[e2e] {sys.argv[2]} x{t['n_seeds']}: {s['env_frames_per_s_all_seeds']} frames/s all seeds; env "
+          f"{s['env_ms_per_agent_step']} ms, learner {s['learner_wait_ms_per_agent_step']} ms per agent step; "
+          f"wall {t['wall_s']:.0f} s")
+else:
+    print(f"[e2e] {sys.argv[2]}: no timing.json (cut by the limit)")
+PY
+done
