@@ -186,7 +186,8 @@ class RunConfig:
     capacity: int = 1_000_000
     """replay capacity in transitions; capped at the run's number of agent steps (more can never be used)"""
     seed_steps: int = 1000
-    """agent steps of uniform random actions before learning starts"""
+    """transitions of uniform random actions before learning starts (agent steps of one world: with several
+    worlds per seed the seed phase lasts ceil(seed_steps / worlds_per_seed) agent steps)"""
     catchup_updates: int | None = None
     """updates done at once when learning starts (None -> seed_steps, as the released code)"""
     eval_every: int = 10_000
@@ -214,6 +215,12 @@ class RunConfig:
     allow_background_overlap: bool = False
     env_backend: str = "dmc"
     """dmc (dm-control, OpenGL; the paper's pictures) | mjx (MJX physics + Warp ray tracing on the device)"""
+    worlds_per_seed: int = 1
+    """environments each seed trains in, stepped together (their episodes in lockstep); every agent step puts
+    one transition per world into the seed's replay, and env_steps counts the steps of all of them"""
+    updates_per_step: int | None = None
+    """updates per agent step once learning runs (None -> worlds_per_seed: one update per transition, the
+    paper's update-to-data ratio; fewer trades sample efficiency for speed)"""
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
     def validate(self) -> "RunConfig":
@@ -232,6 +239,13 @@ class RunConfig:
             raise ValueError(f"env_backend={self.env_backend!r} must be one of {', '.join(ENV_BACKENDS)}")
         if self.seed_steps < 1:
             raise ValueError("seed_steps must be >= 1: the replay needs data before the first update")
+        if self.worlds_per_seed < 1:
+            raise ValueError(f"worlds_per_seed={self.worlds_per_seed} must be >= 1")
+        if self.updates_per_step is not None and self.updates_per_step < 1:
+            raise ValueError(f"updates_per_step={self.updates_per_step} must be >= 1")
+        if self.worlds_per_seed > 1 and self.background != "none":
+            raise ValueError("several worlds per seed run clean backgrounds only for now: drop --worlds-per-seed "
+                             "or --background")
         self.learner.validate()
         return self
 

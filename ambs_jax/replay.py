@@ -11,6 +11,11 @@ reaches into the previous episode (the first frame is repeated, as the environme
 reset). Channels are oldest first. Every stored transition except the k oldest of a full ring (whose frames
 were overwritten) is a valid sample, so sampling is an exact uniform draw, no rejection.
 
+Several worlds per buffer (`stride` S > 1: S environments stepped together, their episodes starting and ending
+together): each insert writes S transitions at consecutive slots, world w's at offset w, so one world's
+episode is a stream with stride S (its step t at slot episode start + t * S + w) and the S episodes of a start
+get the ids episodes - S + w. Frame stacks follow the stream; S = 1 is the one-environment layout above.
+
 Memory: N * H * W * 3 bytes of frames (21.2 GB at N = 1e6, 84 x 84) plus E = N // min_episode_length + k + 2
 reset frames, against ~85 GB for the released code's 12-channel slots.
 
@@ -38,6 +43,7 @@ class ReplayBuffer(struct.PyTreeNode):
     episodes: jax.Array  # episodes started so far (int32)
     cur_t: jax.Array  # step index of the next transition within the current episode
     frame_stack: int = struct.field(pytree_node=False)
+    stride: int = struct.field(pytree_node=False, default=1)  # worlds inserted together (see the module doc)
 
     @property
     def capacity(self) -> int:
@@ -48,15 +54,18 @@ class ReplayBuffer(struct.PyTreeNode):
         return jnp.minimum(self.count, self.capacity)
 
 
-def nbytes(capacity: int, frame_shape: tuple, action_dim: int, min_episode_length: int, frame_stack: int = 3) -> int:
+def nbytes(capacity: int, frame_shape: tuple, action_dim: int, min_episode_length: int, frame_stack: int = 3,
+           stride: int = 1) -> int:
     """Bytes the buffer will take on the device."""
     frame = int(np.prod(frame_shape))
-    e = episode_slots(capacity, min_episode_length, frame_stack)
+    e = episode_slots(capacity, min_episode_length, frame_stack, stride)
     return capacity * (frame + 4 * action_dim + 4 + 4 + 4) + e * frame
 
 
-def episode_slots(capacity: int, min_episode_length: int, frame_stack: int) -> int:
-    return capacity // max(1, min_episode_length) + frame_stack + 2
+def episode_slots(capacity: int, min_episode_length: int, frame_stack: int, stride: int = 1) -> int:
+    """Reset-frame slots: the episodes a full ring holds samples of, plus the partly overwritten and the
+    current ones (of every world)."""
+    return capacity // max(1, min_episode_length) + (frame_stack + 2) * stride
 
 
 def available_bytes(device=None) -> int | None:
@@ -88,19 +97,24 @@ def init(
     verbose: bool = False,
     n: int | None = None,
     devices: int = 1,
+    stride: int = 1,
 ) -> ReplayBuffer:
     """An empty buffer. frame_shape = (H, W, 3): ONE frame, not the stack. `n`: n independent buffers
     stacked on a leading axis (one per seed; use them through `jax.vmap`, e.g. `add_n`), split over `devices`
     devices for the memory check (jit it with `out_shardings` to allocate each device's part in place).
 
     `min_episode_length` (agent steps) sizes the ring of reset frames: episodes shorter than it are not
-    supported (dm-control episodes all have ceil(1000 / action_repeat) steps).
+    supported (dm-control episodes all have ceil(1000 / action_repeat) steps). `stride`: worlds inserted
+    together (`add` then takes (stride, ...) arrays; module doc).
     Raises MemoryError, with a capacity that fits, when the buffer would exceed `memory_fraction` of the
     device's free memory.
     """
-    if capacity < frame_stack + 2:
-        raise ValueError(f"replay capacity {capacity} is too small: it must be at least {frame_stack + 2}")
-    need = nbytes(capacity, frame_shape, action_dim, min_episode_length, frame_stack) * (n or 1) // devices
+    if stride < 1:
+        raise ValueError(f"replay stride {stride}: it must be at least 1 (one world)")
+    if capacity < (frame_stack + 2) * stride:
+        raise ValueError(f"replay capacity {capacity} is too small: it must be at least {(frame_stack + 2) * stride}"
+                         + (f" for {stride} worlds" if stride > 1 else ""))
+    need = nbytes(capacity, frame_shape, action_dim, min_episode_length, frame_stack, stride) * (n or 1) // devices
     if verbose:
         print(f"[replay] capacity {capacity:,} transitions" + (f" x {n} seeds" if n else "")
               + f" -> {need / 2**30:.2f} GiB on {jax.devices()[0].platform}"
@@ -116,7 +130,7 @@ def init(
                 f"{free / 2**30:.1f} GiB is free on {jax.devices()[0]}; pass a capacity of at most {fits:,} "
                 f"(e.g. --capacity {fits})"
             )
-    e = episode_slots(capacity, min_episode_length, frame_stack)
+    e = episode_slots(capacity, min_episode_length, frame_stack, stride)
     lead = () if n is None else (n,)
     z = lambda shape, dtype: jnp.zeros(lead + tuple(shape), dtype)  # noqa: E731
     return ReplayBuffer(
@@ -130,35 +144,42 @@ def init(
         episodes=z((), jnp.int32),
         cur_t=z((), jnp.int32),
         frame_stack=frame_stack,
+        stride=stride,
     )
 
 
 def _start_episode(buf: ReplayBuffer, first_frame) -> ReplayBuffer:
-    slot = buf.episodes % buf.first_frames.shape[0]
+    s = buf.stride
+    slot = (buf.episodes + jnp.arange(s, dtype=jnp.int32)) % buf.first_frames.shape[0]
+    frame = jnp.reshape(first_frame, (s,) + buf.frames.shape[1:])
     return buf.replace(
-        first_frames=buf.first_frames.at[slot].set(first_frame.astype(jnp.uint8)),
-        episodes=buf.episodes + 1,
+        first_frames=buf.first_frames.at[slot].set(frame.astype(jnp.uint8)),
+        episodes=buf.episodes + s,
         cur_t=jnp.zeros((), jnp.int32),
     )
 
 
 def _add(buf: ReplayBuffer, action, reward, next_frame) -> ReplayBuffer:
-    k = buf.count % buf.capacity
+    s = buf.stride
+    w = jnp.arange(s, dtype=jnp.int32)
+    k = (buf.count + w) % buf.capacity
     return buf.replace(
-        frames=buf.frames.at[k].set(next_frame.astype(jnp.uint8)),
-        action=buf.action.at[k].set(action.astype(jnp.float32)),
-        reward=buf.reward.at[k].set(jnp.asarray(reward, jnp.float32)),
-        episode=buf.episode.at[k].set(buf.episodes - 1),
-        t=buf.t.at[k].set(buf.cur_t),
-        count=buf.count + 1,
+        frames=buf.frames.at[k].set(jnp.reshape(next_frame, (s,) + buf.frames.shape[1:]).astype(jnp.uint8)),
+        action=buf.action.at[k].set(jnp.reshape(action, (s, -1)).astype(jnp.float32)),
+        reward=buf.reward.at[k].set(jnp.reshape(jnp.asarray(reward, jnp.float32), (s,))),
+        episode=buf.episode.at[k].set(buf.episodes - s + w),
+        t=buf.t.at[k].set(jnp.broadcast_to(buf.cur_t, (s,))),
+        count=buf.count + s,
         cur_t=buf.cur_t + 1,
     )
 
 
 start_episode = jax.jit(_start_episode, donate_argnums=0)
-start_episode.__doc__ = "start_episode(buf, first_frame (H, W, 3)) -> buf: a new episode begins with this reset frame."
+start_episode.__doc__ = ("start_episode(buf, first_frame (H, W, 3); (stride, H, W, 3) for several worlds) -> buf: a "
+                         "new episode begins with this reset frame.")
 add = jax.jit(_add, donate_argnums=0)
-add.__doc__ = "add(buf, action (A,), reward (), next_frame (H, W, 3)) -> buf: one transition of the current episode."
+add.__doc__ = ("add(buf, action (A,), reward (), next_frame (H, W, 3); each with a leading (stride,) for several "
+               "worlds) -> buf: one transition of the current episode (of every world).")
 # the same over a leading seed axis of a buffer made by init(..., n=N): one call for all seeds
 start_episode_n = jax.jit(jax.vmap(_start_episode), donate_argnums=0)
 add_n = jax.jit(jax.vmap(_add), donate_argnums=0)
@@ -167,7 +188,7 @@ add_n = jax.jit(jax.vmap(_add), donate_argnums=0)
 def sample_range(buf: ReplayBuffer):
     """[lo, hi) of absolute transition indices that are valid samples."""
     hi = buf.count
-    lo = jnp.where(buf.count > buf.capacity, buf.count - buf.capacity + buf.frame_stack, 0)
+    lo = jnp.where(buf.count > buf.capacity, buf.count - buf.capacity + buf.frame_stack * buf.stride, 0)
     return lo, hi
 
 
@@ -179,7 +200,7 @@ def gather(buf: ReplayBuffer, index) -> Batch:
     ep = buf.episode[slot]
     m = t[:, None] + jnp.arange(-k + 1, 2, dtype=jnp.int32)[None]  # (B, k + 1) in-episode frame numbers
     m = jnp.maximum(m, 0)
-    main = (index[:, None] - t[:, None] + m - 1) % buf.capacity
+    main = (index[:, None] + (m - 1 - t[:, None]) * buf.stride) % buf.capacity
     from_main = buf.frames[main]  # (B, k + 1, H, W, 3)
     first = buf.first_frames[ep % buf.first_frames.shape[0]]  # (B, H, W, 3)
     seq = jnp.where((m == 0)[:, :, None, None, None], first[:, None], from_main)

@@ -27,10 +27,11 @@ from ambs_jax import learner, replay
 from ambs_jax.checkpoint import Checkpointer
 from ambs_jax.config import RunConfig, config_diff, run_config_from_dict, to_dict
 from ambs_jax.envs import make_env
-from ambs_jax.envs.pool import Group, InProcessPool, ProcessPool
+from ambs_jax.envs.pool import Group, InProcessPool, ProcessPool, Worlds
 from ambs_jax.logging import CSVLog, TensorBoard, save_video
 
 SAMPLE_SALT = 0x5EED
+WORLD_SEED_OFFSET = 20_000  # world w > 0 of seed s trains in an env seeded s + 20,000 + w (evaluation: s + 10,000 + i)
 CATCHUP_POLL = 10  # catch-up updates between checks for a stop signal
 NEVER = 2**62  # "no further evaluation / checkpoint" (JSON-safe, unlike inf)
 
@@ -107,6 +108,15 @@ def make_step_fn(placement, seed_update: str):
 def explore(states, obs, keys, step):
     """Stochastic actions (N, A) for agent step `step` (each seed's key folded with the step: resumable)."""
     return jax.vmap(lambda s, o, k: learner.act(s, o, jax.random.fold_in(k, step)))(states, obs, keys)
+
+
+@jax.jit
+def explore_worlds(states, obs, keys, step):
+    """`explore` for several worlds per seed: obs (N, W, ...) -> actions (N, W, A), world w's key folded in too."""
+    def one_seed(s, o, k):
+        k = jax.random.fold_in(k, step)
+        return jax.vmap(lambda ow, w: learner.act(s, ow, jax.random.fold_in(k, w)))(o, jnp.arange(o.shape[0]))
+    return jax.vmap(one_seed)(states, obs, keys)
 
 
 @jax.jit
@@ -212,13 +222,19 @@ def evaluate_envs(state, envs, record: bool):
 
 
 def make_envs(cfg: RunConfig):
-    """The training env and `eval_episodes` evaluation envs, each with its own background (disjoint clips)."""
+    """The training env (a `Worlds` of cfg.worlds_per_seed envs when several) and `eval_episodes` evaluation
+    envs, each with its own background (disjoint clips)."""
     if cfg.task.startswith("synthetic"):
         if cfg.background != "none":
             raise ValueError("backgrounds need a dm-control task, not the synthetic one")
         kw = {"episode_agent_steps": cfg.episode_agent_steps}
-        return (make_env(cfg.task, cfg.seed, cfg.action_repeat, **kw),
-                [make_env(cfg.task, cfg.seed + 10_000 + i, cfg.action_repeat, **kw) for i in range(cfg.eval_episodes)])
+        if cfg.worlds_per_seed > 1:
+            train = Worlds([make_env(cfg.task, world_seed(cfg.seed, w), cfg.action_repeat, **kw)
+                            for w in range(cfg.worlds_per_seed)])
+        else:
+            train = make_env(cfg.task, cfg.seed, cfg.action_repeat, **kw)
+        return train, [make_env(cfg.task, cfg.seed + 10_000 + i, cfg.action_repeat, **kw)
+                       for i in range(cfg.eval_episodes)]
     train_bg, eval_bgs = None, [None] * cfg.eval_episodes
     if cfg.background != "none":
         from ambs_jax.envs.backgrounds import make_background, make_backgrounds
@@ -229,10 +245,19 @@ def make_envs(cfg: RunConfig):
         eval_source = cfg.eval_background_source if cfg.eval_background_source is not None else cfg.background_source
         eval_bgs = [first_eval] + [make_background(cfg.background, "eval", eval_source, seed=cfg.seed + 10_000 + i)
                                    for i in range(1, cfg.eval_episodes)]
-    env = make_env(cfg.task, cfg.seed, cfg.action_repeat, background=train_bg)
+    if cfg.worlds_per_seed > 1:  # clean backgrounds only (RunConfig.validate)
+        env = Worlds([make_env(cfg.task, world_seed(cfg.seed, w), cfg.action_repeat)
+                      for w in range(cfg.worlds_per_seed)])
+    else:
+        env = make_env(cfg.task, cfg.seed, cfg.action_repeat, background=train_bg)
     evals = [make_env(cfg.task, cfg.seed + 10_000 + i, cfg.action_repeat, background=bg)
              for i, bg in enumerate(eval_bgs)]
     return env, evals
+
+
+def world_seed(seed: int, w: int) -> int:
+    """The env seed of training world w of `seed` (world 0: the seed itself, as a one-world run)."""
+    return seed if w == 0 else seed + WORLD_SEED_OFFSET + w
 
 
 def make_pool(cfgs, workers: bool | None = None):
@@ -455,14 +480,19 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
         raise
     ar, obs_shape, action_dim, max_episode = pool.spaces()
     frame_shape = obs_shape[:2] + (3,)
-    total_agent_steps = math.ceil(cfg.env_steps / ar)
+    W = cfg.worlds_per_seed  # worlds per seed, stepped together: an agent step is W transitions
+    spa = ar * W  # env steps per agent step (all of a seed's worlds)
+    per_step = cfg.updates_per_step or W  # updates per agent step once learning runs
+    seed_agent_steps = math.ceil(cfg.seed_steps / W)
+    total_agent_steps = math.ceil(cfg.env_steps / spa)
     # the buffer never holds more than the run's transitions; a resumed (possibly extended) run keeps its size
-    capacity = replay_capacity or min(cfg.capacity, total_agent_steps + 1)
+    capacity = replay_capacity or min(cfg.capacity, total_agent_steps * W + 1)
     for d, c in zip(dirs, cfgs):
         (d / "config.json").write_text(json.dumps(
             {"ambs_jax_version": ambs_jax.__version__, "replay_capacity": capacity, "run": to_dict(c)}, indent=2))
     where = dirs[0] if n == 1 else dirs[0].parent
     say(f"[run] {cfg.task}: action repeat {ar}, {cfg.env_steps:,} env steps = {total_agent_steps:,} agent steps"
+        + (f" of {W} worlds per seed, {per_step} updates each" if W > 1 else "")
         + (f", {n} seeds {[c.seed for c in cfgs]}" if n > 1 else "")
         + f", device {placement.describe()}, run dir {where}")
 
@@ -480,7 +510,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     del states
     # made in place: with the seeds sharded, each device allocates only its own seeds' buffers
     buffer = jax.jit(partial(replay.init, capacity, frame_shape, action_dim, max_episode, verbose=not quiet, n=n,
-                             devices=len(placement.devices)), out_shardings=placement.stacked)()
+                             devices=len(placement.devices), stride=W), out_shardings=placement.stacked)()
     # committed to the device, as the arrays a checkpoint restores are: jit keys its cache on committedness, so a
     # fresh and a resumed run then share one compilation of each step (a mix compiled the update 3 times on resume)
     state, buffer, k_act = placement.put((state, buffer, k_act))  # one device: aliases, no copy
@@ -509,13 +539,13 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
             del s_k, r_k
         if not restored_all:
             say("[run] checkpoint holds no replay: refilling it with seed_steps random actions before learning")
-            loop["refill_until"] = loop["agent_step"] + cfg.seed_steps
+            loop["refill_until"] = loop["agent_step"] + seed_agent_steps
         say(f"[run] resumed from {where} at agent step {loop['agent_step']:,} "
-            f"(env step {loop['agent_step'] * ar:,})" + (" (mid-episode: starting a new episode)"
+            f"(env step {loop['agent_step'] * spa:,})" + (" (mid-episode: starting a new episode)"
                                                         if loop.get("mid_episode") else ""))
     elif resume is not None:
         say(f"[run] {where} has no complete checkpoint yet: starting from scratch")
-    resumed_env_step = loop["agent_step"] * ar if resume is not None else None
+    resumed_env_step = loop["agent_step"] * spa if resume is not None else None
 
     fields_train = ["env_step", "agent_step", "episode", "episode_return", "fps", "env_ms", "learner_ms",
                     "n_updates", "wall_time"] + names
@@ -524,7 +554,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                                          "eval_return_std", "eval_returns", "wall_time"],
                         truncate_after=resumed_env_step) for d in dirs]
     tbs = [TensorBoard(d / "tb") for d in dirs]
-    need = replay.nbytes(capacity, frame_shape, action_dim, max_episode) if cfg.save_replay else 0
+    need = replay.nbytes(capacity, frame_shape, action_dim, max_episode, stride=W) if cfg.save_replay else 0
 
     def checkpoint(mid_episode=False):
         rngs = pool.get_rng_states()
@@ -537,7 +567,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     def run_eval():
         t = time.time()
         returns, frames = evaluate(state, pool, record=cfg.video)
-        env_step = loop["agent_step"] * ar
+        env_step = loop["agent_step"] * spa
         for k in np.flatnonzero(alive):
             r = returns[k]
             last_eval[k] = float(r.mean())
@@ -563,7 +593,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     totals = {"env_s": 0.0, "learner_wait_s": 0.0, "eval_s": 0.0, "checkpoint_s": 0.0, "agent_steps": 0,
               "steady_fps": [], "steady_env_ms": [], "steady_learner_ms": []}
     t_env = t_learn = 0.0
-    ep_return, ep_steps = np.zeros(n), 0
+    ep_return, ep_steps = np.zeros((n, W) if W > 1 else n), 0
     t_start_episode = time.time()
     wall0 = time.time() - loop["wall_time"]
     session_start = time.time()
@@ -571,13 +601,15 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=total_agent_steps * ar, initial=loop["agent_step"] * ar, unit="frame", dynamic_ncols=True,
+        bar = tqdm(total=total_agent_steps * spa, initial=loop["agent_step"] * spa, unit="frame", dynamic_ncols=True,
                    desc=cfg.task + (f" x{n} seeds" if n > 1 else ""), mininterval=1.0)
 
     obs = pool.reset()
     buffer = replay.start_episode_n(buffer, obs[..., -3:])
     catchup = cfg.seed_steps if cfg.catchup_updates is None else cfg.catchup_updates
-    learn_from = max(cfg.seed_steps, loop.get("refill_until", 0))
+    learn_from = max(seed_agent_steps, loop.get("refill_until", 0))
+    act_fn = explore if W == 1 else explore_worlds
+    rand_shape = (action_dim,) if W == 1 else (W, action_dim)
     try:
         with _Stop() as stop:
             if loop["agent_step"] == 0 and cfg.eval_every > 0:
@@ -586,10 +618,10 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                 step = loop["agent_step"]
                 t0 = time.time()
                 if step < learn_from:
-                    action = np.stack([r.uniform(-1.0, 1.0, action_dim).astype(np.float32) for r in np_rngs])
+                    action = np.stack([r.uniform(-1.0, 1.0, rand_shape).astype(np.float32) for r in np_rngs])
                 else:
-                    action = np.asarray(explore(state, obs, k_act, step))
-                    n_up = catchup if (step == learn_from and catchup > 0) else 1
+                    action = np.asarray(act_fn(state, obs, k_act, step))
+                    n_up = catchup if (step == learn_from and catchup > 0) else per_step
                     sched = jnp.int32(step)
                     if loop.get("catchup_remaining"):  # a catch-up interrupted by a signal: finish it first
                         for _ in range(loop.pop("catchup_remaining")):
@@ -603,7 +635,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                                 break
                         state, acc = step_fn(state, buffer, acc, sched, batch_size=cfg.batch_size)
                 if not alive.all():  # a diverged seed's NaN actions would upset its simulator
-                    action = np.where(alive[:, None], action, 0.0).astype(np.float32)
+                    action = np.where(alive.reshape((n,) + (1,) * (action.ndim - 1)), action, 0.0).astype(np.float32)
                 t1 = time.time()
                 obs, reward, done = pool.step(action)
                 t2 = time.time()
@@ -615,7 +647,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                 ep_steps += 1
                 loop["agent_step"] = step + 1
                 if bar is not None:
-                    bar.update(ar)
+                    bar.update(spa)
                 if done.any() and not done.all():
                     raise RuntimeError("the seeds' episodes ended at different steps: several seeds in one process "
                                        "need fixed-length episodes (every dm-control task has them)")
@@ -628,18 +660,18 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                 if not done.all():
                     continue
                 # ------------------------------ episode end ------------------------------------------
-                env_step = loop["agent_step"] * ar
+                env_step = loop["agent_step"] * spa
                 loop["wall_time"] = time.time() - wall0
                 m = jax.device_get(acc)
                 n_done = int(m.pop("n_updates")[0])
                 dt = time.time() - t_start_episode
                 shared = {"env_step": env_step, "agent_step": loop["agent_step"], "episode": loop["episode"],
-                          "fps": ep_steps * ar / max(dt, 1e-9), "env_ms": 1e3 * t_env / ep_steps,
+                          "fps": ep_steps * spa / max(dt, 1e-9), "env_ms": 1e3 * t_env / ep_steps,
                           "learner_ms": 1e3 * t_learn / ep_steps, "n_updates": n_done, "wall_time": loop["wall_time"]}
                 diverged = {}  # seed index -> its non-finite metric names
                 for k in np.flatnonzero(alive):
                     means = {name: float(v[k]) / n_done for name, v in m.items()} if n_done else {}
-                    row = dict(shared, episode_return=ep_return[k], **means)
+                    row = dict(shared, episode_return=float(np.mean(ep_return[k])), **means)
                     train_csvs[k].write(row)
                     tbs[k].scalars("train", {c: row[c] for c in ("episode_return", "fps", "env_ms", "learner_ms")}
                                    | means, env_step)
@@ -652,7 +684,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                         diverged[k] = bad
                 totals["env_s"] += t_env
                 totals["learner_wait_s"] += t_learn
-                if n_done == ep_steps:  # a steady-state episode: one update per agent step, no catch-up
+                if n_done == ep_steps * per_step:  # a steady-state episode: per_step updates per agent step, no catch-up
                     totals["steady_fps"].append(shared["fps"])
                     totals["steady_env_ms"].append(shared["env_ms"])
                     totals["steady_learner_ms"].append(shared["learner_ms"])
@@ -668,10 +700,10 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                     last = mean_last_eval()
                     bar.set_postfix(ret=f"{ep_return[alive].mean():.0f}", eval="-" if last is None else f"{last:.0f}",
                                     fps=f"{shared['fps'] * alive.sum():.0f}")
-                loop["episode"] += 1
+                loop["episode"] += W
                 acc = zero_acc(names, n, placement)
                 t_env = t_learn = 0.0
-                ep_return, ep_steps = np.zeros(n), 0
+                ep_return, ep_steps = np.zeros((n, W) if W > 1 else n), 0
                 if env_step >= loop["next_eval"]:
                     te = time.time()
                     run_eval()
@@ -696,7 +728,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                 buffer = replay.start_episode_n(buffer, obs[..., -3:])
             # ------------------------------ end of run ---------------------------------------------------
             first_alive = int(np.flatnonzero(alive)[0])
-            if eval_csv_last_step(dirs[first_alive]) != loop["agent_step"] * ar:
+            if eval_csv_last_step(dirs[first_alive]) != loop["agent_step"] * spa:
                 run_eval()
             loop["wall_time"] = time.time() - wall0
             checkpoint(mid_episode=False)
@@ -711,7 +743,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
             ck.close()
         pool.close()
     last = mean_last_eval()
-    say(f"[run] done: {loop['agent_step'] * ar:,} env steps in {loop['wall_time']:.0f} s; final eval return "
+    say(f"[run] done: {loop['agent_step'] * spa:,} env steps in {loop['wall_time']:.0f} s; final eval return "
         + (f"{last:.1f}" if n == 1 else f"{last:.1f} (mean of {int(alive.sum())} seeds)") + f"; run dir {where}")
     return dirs[0] if n == 1 else dirs
 
@@ -749,15 +781,17 @@ def load_conv_trunk(state, source) -> "learner.TrainState":
 def write_timing(run_dir, cfg, ar, totals, wall_s, n_seeds: int = 1):
     """timing.json: where this session's wall time went, and the steady-state frame rate."""
     med = lambda xs: float(np.median(xs)) if xs else None  # noqa: E731
+    spa = ar * cfg.worlds_per_seed  # env steps per agent step
     out = {
         "device": jax.devices()[0].device_kind, "backend": jax.default_backend(), "task": cfg.task,
-        "action_repeat": ar, "batch_size": cfg.batch_size, "agent_steps": totals["agent_steps"],
-        "env_steps": totals["agent_steps"] * ar, "wall_s": wall_s,
+        "action_repeat": ar, "worlds_per_seed": cfg.worlds_per_seed,
+        "updates_per_agent_step": cfg.updates_per_step or cfg.worlds_per_seed, "batch_size": cfg.batch_size,
+        "agent_steps": totals["agent_steps"], "env_steps": totals["agent_steps"] * spa, "wall_s": wall_s,
         "env_s": totals["env_s"], "learner_wait_s": totals["learner_wait_s"], "eval_s": totals["eval_s"],
         "checkpoint_s": totals["checkpoint_s"],
         "n_seeds": n_seeds,
-        "env_frames_per_s_overall": totals["agent_steps"] * ar / max(wall_s, 1e-9),
-        "env_frames_per_s_overall_all_seeds": n_seeds * totals["agent_steps"] * ar / max(wall_s, 1e-9),
+        "env_frames_per_s_overall": totals["agent_steps"] * spa / max(wall_s, 1e-9),
+        "env_frames_per_s_overall_all_seeds": n_seeds * totals["agent_steps"] * spa / max(wall_s, 1e-9),
         "steady_state": {"episodes": len(totals["steady_fps"]), "env_frames_per_s": med(totals["steady_fps"]),
                          "env_frames_per_s_all_seeds": None if not totals["steady_fps"]
                          else n_seeds * med(totals["steady_fps"]),

@@ -70,6 +70,39 @@ def time_dmc(task: str, steps: int) -> dict:
     return {"task": task, "agent_steps_per_s": steps / dt, "action_repeat": env.action_repeat}
 
 
+def plot(record: dict, path) -> None:
+    """Bars per task: agent steps/s of the mjx env at each world count measured, and of one dm-control env (log
+    scale)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys([r["task"] for r in record["mjx"]] + [r["task"] for r in record["dmc"]]))
+    worlds = sorted({r["worlds"] for r in record["mjx"]})
+    series = [(f"mjx, {n:,} worlds", {r["task"]: r["agent_steps_per_s"] for r in record["mjx"] if r["worlds"] == n})
+              for n in worlds] + [("dm-control, 1 env", {r["task"]: r["agent_steps_per_s"] for r in record["dmc"]})]
+    fig, ax = plt.subplots(figsize=(1.6 * len(tasks) + 2, 4.2))
+    width = 0.8 / len(series)
+    for i, (label, vals) in enumerate(series):
+        xs = [j + (i - (len(series) - 1) / 2) * width for j, t in enumerate(tasks) if t in vals]
+        ys = [vals[t] for t in tasks if t in vals]
+        bars = ax.bar(xs, ys, width, label=label)
+        for b, y in zip(bars, ys):
+            ax.text(b.get_x() + b.get_width() / 2, y * 1.08, f"{y:,.0f}", ha="center", va="bottom", fontsize=6,
+                    rotation=90)
+    ax.set_yscale("log")
+    ax.set_xticks(range(len(tasks)), [t.replace("_", "\n", 1) for t in tasks], fontsize=8)
+    ax.set_ylabel("agent steps / s (env alone)")
+    ax.set_ylim(top=ax.get_ylim()[1] * 8)
+    ax.set_title(f"mjx env (MJX physics + Warp ray tracing, 84x84) vs one dm-control env\n{record['device_kind']}, "
+                 f"{record['date'][:10]}", fontsize=9)
+    ax.legend(fontsize=7, loc="upper right", ncol=len(series))
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench_env", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -88,7 +121,16 @@ def main(argv=None) -> int:
     p.add_argument("--worlds-first", action="store_true",
                    help="loop over world counts outside tasks (every task at the first count before any at the "
                         "second), so a --budget-s cut loses world counts rather than tasks")
+    p.add_argument("--png", default=None, help="bar plot of the results (PNG)")
+    p.add_argument("--replot", metavar="JSON", default=None,
+                   help="measure nothing: draw --png from a JSON this tool wrote earlier")
     args = p.parse_args(argv)
+    if args.replot:
+        if not args.png:
+            p.error("--replot needs --png")
+        plot(json.loads(Path(args.replot).read_text()), args.png)
+        print(f"wrote {args.png}")
+        return 0
     import jax
 
     from ambs_jax.envs import ensure_gl_backend
@@ -136,6 +178,9 @@ def main(argv=None) -> int:
     save()
     if args.out:
         print(f"wrote {args.out}")
+    if args.png:
+        plot(record, args.png)
+        print(f"wrote {args.png}")
     return 0
 
 

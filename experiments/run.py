@@ -42,6 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
       help="dmc (default: dm-control physics + OpenGL, the paper's pictures) or mjx (MJX physics + Warp ray "
            "tracing, every world on the device, frames straight into the device replay; clean backgrounds; "
            "needs pip install 'ambs_jax[mjx]'; README says how its pictures differ)")
+    a("--worlds-per-seed", type=int, metavar="W",
+      help="environments each seed trains in, stepped together (default 1, the paper's); every agent step adds "
+           "W transitions to the seed's replay and --env-steps counts all of them. Fastest with --env-backend mjx")
+    a("--updates-per-step", type=int, metavar="K",
+      help="updates per agent step (default: --worlds-per-seed, i.e. one update per transition as the paper; "
+           "fewer trades sample efficiency for speed)")
     a("--env-workers", choices=["auto", "on", "off"],
       help="step each seed's environments in its own worker process (auto: on for several dm-control seeds)")
     a("--env-steps", type=int, help=f"total ENVIRONMENT steps (default {d.env_steps:,})")
@@ -65,7 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     a("--batch-size", type=int, help=f"batch size (default {d.batch_size})")
     a("--capacity", type=int, help=f"replay capacity in transitions (default {d.capacity:,}; capped at the run's "
                                    "agent steps)")
-    a("--seed-steps", type=int, help=f"agent steps of random actions before learning (default {d.seed_steps})")
+    a("--seed-steps", type=int, help=f"transitions of random actions before learning (default {d.seed_steps}; "
+                                     "agent steps of one world)")
     a("--eval-every", type=int, help=f"environment steps between evaluations (default {d.eval_every:,}; 0: only "
                                      "at the end)")
     a("--eval-episodes", type=int, help=f"deterministic evaluation episodes (default {d.eval_episodes})")

@@ -134,3 +134,12 @@ def test_mjx_training_run_writes_everything(tmp_path):
     cols = train[0].split(",")
     row = dict(zip(cols, train[1].split(",")))
     assert int(row["n_updates"]) >= 20 and np.isfinite(float(row["critic_loss"]))
+
+    two = MJXPool([cfg.replace(worlds_per_seed=2)])  # several worlds per seed: (seeds, worlds, ...)
+    obs = two.reset()
+    assert obs.shape == (1, 2, 84, 84, 9)
+    qpos = np.asarray(two._train[0].data.qpos)
+    assert qpos.shape == (2, 2) and not np.array_equal(qpos[0], qpos[1])  # each world its own reset
+    obs2, r, done = two.step(np.zeros((1, 2, 1), np.float32))
+    assert obs2.shape == (1, 2, 84, 84, 9) and r.shape == (1, 2) and done.shape == (1, 2)
+    np.testing.assert_array_equal(np.asarray(obs2[..., :6]), np.asarray(obs[..., 3:]))

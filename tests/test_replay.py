@@ -109,3 +109,43 @@ def test_insert_donates_the_buffer():
     buf2 = replay.add(buf, jnp.zeros(2), 0.0, jnp.zeros((H, W, 3), jnp.uint8))
     assert int(buf2.count) == 4
     assert frames.is_deleted()  # updated in place on the device, no copy of the ring
+
+
+def fill_worlds(capacity, lengths, worlds, seed=0):
+    """`worlds` streams inserted together (stride): S naive buffers, one per world, as the reference."""
+    rng = np.random.default_rng(seed)
+    buf = replay.init(capacity, (H, W, 3), 2, min(lengths), frame_stack=K, stride=worlds)
+    refs = [NaiveBuffer(capacity) for _ in range(worlds)]
+    for n in lengths:
+        f0 = rng.integers(0, 256, (worlds, H, W, 3), dtype=np.uint8)
+        buf = replay.start_episode(buf, jnp.asarray(f0))
+        for w, ref in enumerate(refs):
+            ref.start(f0[w])
+        for t in range(n):
+            a = rng.uniform(-1, 1, (worlds, 2)).astype(np.float32)
+            r = rng.uniform(size=worlds).astype(np.float32)
+            f = rng.integers(0, 256, (worlds, H, W, 3), dtype=np.uint8)
+            buf = replay.add(buf, jnp.asarray(a), jnp.asarray(r), jnp.asarray(f))
+            for w, ref in enumerate(refs):
+                ref.add(a[w], r[w], f[w])
+    return buf, refs
+
+
+@pytest.mark.parametrize("capacity", [200, 30])  # without and with wrap-around
+def test_several_worlds_are_separate_streams(capacity):
+    worlds, lengths = 3, [7, 5, 9]
+    buf, refs = fill_worlds(capacity, lengths, worlds)
+    assert buf.stride == worlds and int(buf.count) == worlds * sum(lengths) and int(buf.episodes) == worlds * 3
+    lo, hi = (int(x) for x in replay.sample_range(buf))
+    assert hi == int(buf.count) and lo == (0 if capacity == 200 else hi - capacity + K * worlds)
+    batch = replay.gather(buf, jnp.arange(lo, hi, dtype=jnp.int32))
+    chex.assert_shape([batch.obs, batch.next_obs], (hi - lo, H, W, 3 * K))
+    for row, g in enumerate(range(lo, hi)):
+        w, step = g % worlds, g // worlds  # world w's transition number `step` (episodes start together)
+        obs, a, r, nxt = refs[w].items[len(refs[w].items) - (hi // worlds - step)]
+        np.testing.assert_array_equal(batch.obs[row], obs)
+        np.testing.assert_array_equal(batch.next_obs[row], nxt)
+        np.testing.assert_array_equal(batch.action[row], a)
+        assert float(batch.reward[row]) == float(r)
+    with pytest.raises(ValueError, match="for 3 worlds"):
+        replay.init(14, (H, W, 3), 2, 5, frame_stack=K, stride=3)

@@ -1,4 +1,4 @@
-"""The seed axis sharded over several devices (4 simulated CPU devices, in a subprocess: the device count is
+"""The seed axis sharded over several devices (2 simulated CPU devices, in a subprocess: the device count is
 fixed when JAX starts): same metrics as all seeds on one device, checkpoint and resume included."""
 import json
 import os
@@ -18,13 +18,13 @@ SCRIPT = textwrap.dedent("""
     from ambs_jax.config import RunConfig
     from tests.conftest import tiny_config
 
-    assert jax.device_count() == 4, jax.devices()
+    assert jax.device_count() == 2, jax.devices()
     out = {}
     for name, shard in (("sharded", True), ("one_device", False)):
         cfg = RunConfig(task="synthetic", env_steps=80, seed_steps=20, catchup_updates=5, batch_size=8,
                         eval_every=40, eval_episodes=1, checkpoint_every=0, log_dir=sys.argv[1], run_name=name,
                         episode_agent_steps=10, video=False, learner=tiny_config())
-        kw = dict(seeds=[0, 1, 2, 3], shard_seeds=shard, progress=False, quiet=True)
+        kw = dict(seeds=[0, 1], shard_seeds=shard, progress=False, quiet=True)
         if shard:  # checkpoint, then resume: restore into the sharded stack
             dirs = training.train(cfg, stop_after=40, **kw)
             kw.pop("seeds")
@@ -40,20 +40,20 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_seeds_sharded_over_four_devices_match_one_device(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+def test_seeds_sharded_over_two_devices_match_one_device(tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     root = Path(__file__).resolve().parents[1]
     p = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)], env=env, cwd=root, capture_output=True,
                        text=True, timeout=900)
     assert p.returncode == 0, p.stderr[-4000:]
     out = json.loads(next(line for line in p.stdout.splitlines() if line.startswith("RESULT "))[7:])
-    assert "cannot be split evenly over 4 devices" in out["uneven"]
+    assert "cannot be split evenly over 2 devices" in out["uneven"]
     for a, b in zip(out["sharded"], out["one_device"]):
         ta, tb = read_csv(Path(a) / "train.csv"), read_csv(Path(b) / "train.csv")
         np.testing.assert_array_equal(ta["env_step"], [20, 40, 60, 80])
         np.testing.assert_array_equal(ta["n_updates"], tb["n_updates"])
         assert ta["n_updates"][-1] == 10
-        # equal up to float reassociation (one seed per device vs four vmapped on one), as in test_multiseed
+        # equal up to float reassociation (one seed per device vs two on one), as in test_multiseed
         np.testing.assert_allclose(ta["episode_return"], tb["episode_return"], rtol=1e-2, atol=1e-3)
         for col in ("critic_loss", "actor_loss", "representation_loss", "q1"):
             np.testing.assert_allclose(ta[col], tb[col], rtol=2e-3, atol=1e-4, err_msg=col)

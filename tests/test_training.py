@@ -92,6 +92,48 @@ def test_resume_is_exact(tmp_path, finished_run):
                                read_csv(ref_dir / "eval.csv")["eval_return_mean"], rtol=1e-4)
 
 
+def test_several_worlds_per_seed(tmp_path):
+    """Two worlds per seed (synthetic): each agent step adds both worlds' transitions, env steps count both, one
+    update per transition by default (updates_per_step 1 halves it); stop + resume is exact."""
+    from ambs_jax import replay
+
+    cfg = tiny_run(tmp_path, worlds_per_seed=2, env_steps=160, seed_steps=20, catchup_updates=5,
+                   checkpoint_every=0, eval_every=0, eval_episodes=1)
+    d = training.train(cfg, progress=False, quiet=True)
+    train = read_csv(d / "train.csv")
+    # action repeat 2 x 2 worlds = 4 env steps per agent step; 20 agent steps an episode
+    np.testing.assert_array_equal(train["env_step"], [80, 160])
+    np.testing.assert_array_equal(train["agent_step"], [20, 40])
+    np.testing.assert_array_equal(train["episode"], [0, 2])  # episodes finished before the row (both worlds)
+    # seed phase: 20 transitions = 10 agent steps; then the 5 catch-up updates and 2 per agent step
+    np.testing.assert_array_equal(train["n_updates"], [5 + 2 * 9, 2 * 20])
+    timing = json.loads((d / "timing.json").read_text())
+    assert timing["worlds_per_seed"] == 2 and timing["env_steps"] == 160 and timing["steady_state"]["episodes"] == 1
+    capacity = json.loads((d / "config.json").read_text())["replay_capacity"]
+    assert capacity == 40 * 2 + 1  # the run's transitions (both worlds) + 1
+    fresh = learner.create(cfg.learner, (84, 84, 9), 6, jax.random.PRNGKey(0))
+    abstract = jax.eval_shape(lambda: replay.init(capacity, (84, 84, 3), 6, 20, stride=2, check_memory=False))
+    ck = Checkpointer(d / "checkpoints")
+    state, loop, buf = ck.restore(fresh, abstract)
+    ck.close()
+    assert int(state.step) == 5 + 2 * 29 and loop["agent_step"] == 40
+    assert int(buf.count) == 80 and int(buf.episodes) == 2 * 3 and buf.stride == 2  # 2 episodes + the next reset
+    # the two worlds are different environments (own seeds): their streams differ
+    frames = np.asarray(buf.frames[:80]).reshape(40, 2, -1)
+    assert not np.array_equal(frames[:, 0], frames[:, 1])
+
+    half = cfg.replace(run_name="half", updates_per_step=1)
+    d2 = training.train(half, progress=False, quiet=True, stop_after=80)
+    training.train(half, resume=d2, progress=False, quiet=True)
+    t2 = read_csv(d2 / "train.csv")
+    np.testing.assert_array_equal(t2["n_updates"], [5 + 9, 20])
+    ref = training.train(half.replace(run_name="half_ref"), progress=False, quiet=True)
+    for col in ("episode_return", "critic_loss", "actor_loss"):
+        np.testing.assert_allclose(t2[col], read_csv(ref / "train.csv")[col], rtol=1e-4, err_msg=col)
+    with pytest.raises(ValueError, match="clean backgrounds only"):
+        cfg.replace(task="cheetah_run", background="video").validate()
+
+
 def test_resume_refuses_other_config(finished_run):
     cfg, d = finished_run
     with pytest.raises(training.ResumeError, match="seed: run has 0, you asked for 5"):

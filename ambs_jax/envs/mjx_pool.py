@@ -5,8 +5,9 @@ replay buffer without visiting the host (`experiments.run --env-backend mjx`).
 It answers the same calls as `ambs_jax.envs.pool`'s pools (`spaces`, `reset`, `step`, `eval_reset`,
 `eval_step`, RNG state for resume), so `training.train` runs it unchanged, with two differences: observations are
 device arrays (uint8, (seeds, H, W, 3k), channels last, oldest frame first, as dm-control's), and only the
-rewards and done flags (a few bytes a step) come to the host. One world per seed trains (the released code's one
-environment); the `eval_episodes` evaluation worlds of every seed step together in one call.
+rewards and done flags (a few bytes a step) come to the host. Each seed trains in `worlds_per_seed` worlds (default
+one, the released code's one environment; several: observations (seeds, W, H, W, 3k), rewards and dones
+(seeds, W)); the `eval_episodes` evaluation worlds of every seed step together in one call.
 
 Every world of a pool starts its episodes together and all episodes last 1,000 env steps, as the loop needs.
 Randomness: seed s's training worlds draw their resets from jax.random.key(s), its evaluation worlds from
@@ -71,13 +72,14 @@ class MJXPool:
                              "use --env-backend dmc for distracting backgrounds")
         require_warp()
         self.n, self.e, self.k = len(cfgs), int(cfg.eval_episodes), int(frame_stack)
+        self.w = int(cfg.worlds_per_seed)
         rc = render or render_config(cfg.task)
         self.size = rc.size
-        self.env, _, *self._train_fns = programs(cfg.task, cfg.action_repeat, self.n, self.k, rc)
+        self.env, _, *self._train_fns = programs(cfg.task, cfg.action_repeat, self.n * self.w, self.k, rc)
         self._eval_fns = programs(cfg.task, cfg.action_repeat, self.n * self.e, self.k, rc)[2:]
         self.keys = [[jax.random.key(c.seed), jax.random.key(c.seed + EVAL_SEED_OFFSET)] for c in cfgs]
         self._train = self._eval = None  # (EnvState batch, frame stacks) / EnvState batch
-        self._all_live = jnp.ones((self.n,), bool)  # the training worlds always step
+        self._all_live = jnp.ones((self.n * self.w,), bool)  # the training worlds always step
 
     def _draw(self, which: int, per_seed: int):
         """Fresh reset keys (seeds * per_seed,) for the training (0) or evaluation (1) worlds; the seeds' keys
@@ -93,17 +95,22 @@ class MJXPool:
         return (self.env.action_repeat, (self.size, self.size, 3 * self.k), self.env.action_dim,
                 self.env.episode_agent_steps)
 
+    def _per_seed(self, x):
+        """(seeds * W, ...) -> (seeds, ...) for one world per seed, (seeds, W, ...) for several."""
+        return x.reshape((self.n,) + ((self.w,) if self.w > 1 else ()) + x.shape[1:])
+
     def reset(self):
-        states, stacks = self._train_fns[0](self._draw(0, 1))
+        states, stacks = self._train_fns[0](self._draw(0, self.w))
         self._train = (states, stacks)
-        return stacks
+        return self._per_seed(stacks)
 
     def step(self, actions):
         states, stacks = self._train
-        states, stacks, reward, done = self._train_fns[1](states, stacks, jnp.asarray(actions, jnp.float32),
-                                                          self._all_live)
+        actions = jnp.asarray(actions, jnp.float32).reshape((self.n * self.w, -1))
+        states, stacks, reward, done = self._train_fns[1](states, stacks, actions, self._all_live)
         self._train = (states, stacks)
-        return stacks, np.asarray(reward, np.float64), np.asarray(done)
+        return (self._per_seed(stacks), self._per_seed(np.asarray(reward, np.float64)),
+                self._per_seed(np.asarray(done)))
 
     def eval_reset(self):
         states, stacks = self._eval_fns[0](self._draw(1, self.e))

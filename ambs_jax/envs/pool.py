@@ -58,6 +58,36 @@ class Group:
                 e.close()
 
 
+class Worlds:
+    """W environments of one seed as one: reset() -> (W, ...) observations; step(actions (W, A)) -> (obs (W, ...),
+    rewards (W,), dones (W,)). Their episodes have one fixed length, so they start and end together."""
+
+    def __init__(self, envs):
+        self.envs = list(envs)
+        e = self.envs[0]
+        self.action_repeat, self.observation_shape, self.action_dim = e.action_repeat, e.observation_shape, e.action_dim
+        self.max_episode_agent_steps = e.max_episode_agent_steps
+
+    def reset(self):
+        return np.stack([e.reset() for e in self.envs])
+
+    def step(self, actions):
+        out = [e.step(a) for e, a in zip(self.envs, actions)]
+        return (np.stack([o for o, _, _ in out]), np.array([r for _, r, _ in out], np.float64),
+                np.array([d for _, _, d in out]))
+
+    def get_rng_state(self):
+        return [e.get_rng_state() for e in self.envs]
+
+    def set_rng_state(self, states):
+        for e, s in zip(self.envs, states):
+            e.set_rng_state(s)
+
+    def close(self):
+        for e in self.envs:
+            e.close()
+
+
 class _Pool:
     n: int
 
@@ -72,7 +102,7 @@ class _Pool:
 
     def step(self, actions):
         out = self._call("step", [(a,) for a in actions])
-        return (np.stack([o for o, _, _ in out]), np.array([r for _, r, _ in out], np.float64),
+        return (np.stack([o for o, _, _ in out]), np.array([np.asarray(r) for _, r, _ in out], np.float64),
                 np.array([d for _, _, d in out]))
 
     def eval_reset(self) -> np.ndarray:
