@@ -11,6 +11,7 @@ this machine's GL backend).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -19,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 
-def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int) -> dict:
+def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int, render_overrides=None,
+             physics_only: bool = False) -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -27,7 +29,19 @@ def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int) -> dict:
     from ambs_jax.envs.mjx_render import render_config
 
     t0 = time.perf_counter()
-    env, _, reset, step = programs(task, None, n, 3, render_config(task))
+    rc = render_config(task, **(render_overrides or {}))
+    if physics_only:  # the same worlds without pixels: what the render costs is the difference
+        from ambs_jax.envs.mjx_env import MJXEnv
+
+        env = MJXEnv(task)
+        vreset, vstep = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+        reset = lambda keys: (vreset(keys), jnp.zeros((), jnp.uint8))  # noqa: E731
+
+        def step(states, stacks, actions, live):
+            states, r, d = vstep(states, actions)
+            return states, states.t, r, d  # "stacks": something the step produced, to block on
+    else:
+        env, _, reset, step = programs(task, None, n, 3, rc)
     states, stacks = reset(jax.random.split(jax.random.key(0), n))
     jax.block_until_ready(stacks)
     t_reset = time.perf_counter() - t0
@@ -49,6 +63,7 @@ def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int) -> dict:
         per_call.append((time.perf_counter() - t0) / iters)
     ms = 1e3 * float(np.median(per_call))
     return {"task": task, "worlds": n, "action_repeat": env.action_repeat, "ms_per_call": ms,
+            "render": None if physics_only else dataclasses.asdict(rc),
             "agent_steps_per_s": n / (ms / 1e3), "env_steps_per_s": n * env.action_repeat / (ms / 1e3),
             "reset_compile_and_run_s": t_reset, "step_first_call_s": t_first,
             "window_ms_per_call": [1e3 * x for x in per_call]}
@@ -121,6 +136,11 @@ def main(argv=None) -> int:
     p.add_argument("--worlds-first", action="store_true",
                    help="loop over world counts outside tasks (every task at the first count before any at the "
                         "second), so a --budget-s cut loses world counts rather than tasks")
+    p.add_argument("--spp", type=int, default=None, metavar="N",
+                   help="N x N rays per pixel instead of the task preset's (3): what anti-aliasing costs")
+    p.add_argument("--no-shadows", action="store_true", help="render without shadow rays")
+    p.add_argument("--physics-only", action="store_true",
+                   help="step the worlds without rendering (the render's cost is the difference)")
     p.add_argument("--png", default=None, help="bar plot of the results (PNG)")
     p.add_argument("--replot", metavar="JSON", default=None,
                    help="measure nothing: draw --png from a JSON this tool wrote earlier")
@@ -146,6 +166,9 @@ def main(argv=None) -> int:
               "command": "python -m experiments.bench_env " + " ".join(argv if argv is not None else sys.argv[1:]),
               "versions": {"jax": jax.__version__}, "mjx": [], "dmc": []}
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    record["variant"] = ("physics only (no render)" if args.physics_only else
+                         ", ".join([f"{args.spp}x{args.spp} rays per pixel"] * (args.spp is not None)
+                                   + ["no shadows"] * args.no_shadows) or "task presets")
     pairs = [(t, n) for n in worlds for t in tasks] if args.worlds_first else [(t, n) for t in tasks for n in worlds]
     start = time.perf_counter()
     record["skipped"] = []
@@ -160,9 +183,11 @@ def main(argv=None) -> int:
             record["skipped"] = [{"task": t, "worlds": m} for t, m in pairs[i:]]
             print(f"[env] --budget-s {args.budget_s:.0f} s spent: {len(pairs) - i} measurements skipped", flush=True)
             break
-        r = time_mjx(task, n, args.iters, args.windows, args.warmup)
+        over = {k: v for k, v in (("samples_per_pixel", args.spp), ("shadows", False if args.no_shadows else None))
+                if v is not None}
+        r = time_mjx(task, n, args.iters, args.windows, args.warmup, over, args.physics_only)
         record["mjx"].append(r)
-        print(f"[env] {task:>18s} mjx {n:>6d} worlds: {r['ms_per_call']:9.2f} ms per call = "
+        print(f"[env] {task:>18s} mjx {n:>6d} worlds ({record['variant']}): {r['ms_per_call']:9.2f} ms per call = "
               f"{r['agent_steps_per_s']:12,.0f} agent steps/s (first call {r['step_first_call_s']:.1f} s, reset "
               f"{r['reset_compile_and_run_s']:.1f} s)", flush=True)
         save()
