@@ -215,6 +215,9 @@ class RunConfig:
     allow_background_overlap: bool = False
     env_backend: str = "dmc"
     """dmc (dm-control, OpenGL; the paper's pictures) | mjx (MJX physics + Warp ray tracing on the device)"""
+    mjx_spp: int | None = None
+    """mjx backend: n x n rays per pixel (None -> the render preset's 3 x 3, chosen to match dm-control's
+    pictures; 1 renders several times faster with harder edges; README)"""
     worlds_per_seed: int = 1
     """environments each seed trains in, stepped together (their episodes in lockstep); every agent step puts
     one transition per world into the seed's replay, and env_steps counts the steps of all of them"""
@@ -239,6 +242,11 @@ class RunConfig:
             raise ValueError(f"env_backend={self.env_backend!r} must be one of {', '.join(ENV_BACKENDS)}")
         if self.seed_steps < 1:
             raise ValueError("seed_steps must be >= 1: the replay needs data before the first update")
+        if self.mjx_spp is not None and self.env_backend != "mjx":
+            raise ValueError(f"--mjx-spp {self.mjx_spp} sets the mjx renderer's rays per pixel: it needs "
+                             "--env-backend mjx (dm-control renders with OpenGL)")
+        if self.mjx_spp is not None and self.mjx_spp < 1:
+            raise ValueError(f"mjx_spp={self.mjx_spp} must be >= 1 (rays per pixel side)")
         if self.worlds_per_seed < 1:
             raise ValueError(f"worlds_per_seed={self.worlds_per_seed} must be >= 1")
         if self.updates_per_step is not None and self.updates_per_step < 1:

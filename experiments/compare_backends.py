@@ -20,7 +20,7 @@ import numpy as np
 TASKS = ("cartpole_swingup", "finger_spin", "cheetah_run", "walker_walk", "reacher_easy", "ball_in_cup_catch")
 
 
-def frames(task: str, seed: int, steps: int, size: int):
+def frames(task: str, seed: int, steps: int, size: int, spp: int | None = None):
     """(dm-control frame, mjx frame) of one state, uint8 (size, size, 3) each."""
     import jax
 
@@ -37,7 +37,8 @@ def frames(task: str, seed: int, steps: int, size: int):
     for _ in range(steps * env.action_repeat):
         dm.step(rng.uniform(spec.minimum, spec.maximum).astype(np.float32))
     ref = dm.physics.render(size, size, camera_id=0)
-    renderer = MJXRenderer(env, 1, render_config(task, size=size))
+    over = {} if spp is None else {"samples_per_pixel": spp}
+    renderer = MJXRenderer(env, 1, render_config(task, size=size, **over))
     state = jax.tree_util.tree_map(lambda x: x[None], env.from_dm_control(dm.physics))
     return ref, np.asarray(jax.jit(renderer)(state))[0]
 
@@ -50,6 +51,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="dm-control task seed (default 0)")
     p.add_argument("--steps", type=int, default=10, help="random agent steps before the picture (default 10)")
     p.add_argument("--size", type=int, default=84, help="frame size in pixels (default 84, the agents' input)")
+    p.add_argument("--spp", type=int, default=None, metavar="N",
+                   help="N x N rays per pixel instead of the preset's 3 x 3 (experiments.run --mjx-spp)")
     args = p.parse_args(argv)
     from ambs_jax.envs import ensure_gl_backend
     from ambs_jax.envs.mjx_render import warp_error
@@ -74,10 +77,10 @@ def main(argv=None) -> int:
         return 2
     record = {"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": "python -m experiments.compare_backends "
               + " ".join(argv if argv is not None else sys.argv[1:]), "seed": args.seed, "steps": args.steps,
-              "size": args.size, "mean_abs_diff": {}}
+              "size": args.size, "samples_per_pixel": args.spp or 3, "mean_abs_diff": {}}
     fig, axes = plt.subplots(3, len(tasks), figsize=(2.0 * len(tasks), 6.6), squeeze=False)
     for j, task in enumerate(tasks):
-        ref, img = frames(task, args.seed, args.steps, args.size)
+        ref, img = frames(task, args.seed, args.steps, args.size, args.spp)
         diff = np.abs(ref.astype(np.float64) - img.astype(np.float64))
         record["mean_abs_diff"][task] = float(diff.mean() / 255.0)
         print(f"{task:>18s}: mean |difference| {diff.mean() / 255.0:.4f} ({diff.mean():.1f}/255)")
@@ -91,8 +94,9 @@ def main(argv=None) -> int:
                 ax.set_ylabel(label, fontsize=8)
         axes[0, j].set_title(task, fontsize=9)
         axes[2, j].set_xlabel(f"mean {record['mean_abs_diff'][task]:.3f}", fontsize=8)
-    fig.suptitle(f"the same states, {args.size}x{args.size}, camera 0 (dm-control seed {args.seed}, "
-                 f"{args.steps} random agent steps)", fontsize=10)
+    spp = args.spp or 3
+    fig.suptitle(f"the same states, {args.size}x{args.size}, camera 0, mjx with {spp}x{spp} rays per pixel "
+                 f"(dm-control seed {args.seed}, {args.steps} random agent steps)", fontsize=10)
     fig.tight_layout()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

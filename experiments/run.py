@@ -42,9 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
       help="dmc (default: dm-control physics + OpenGL, the paper's pictures) or mjx (MJX physics + Warp ray "
            "tracing, every world on the device, frames straight into the device replay; clean backgrounds; "
            "needs pip install 'ambs_jax[mjx]'; README says how its pictures differ)")
+    a("--mjx-spp", type=int, metavar="N",
+      help="mjx backend: N x N rays per pixel (default 3, the preset chosen to match dm-control's pictures; 1 is "
+           "several times faster with harder edges: README)")
     a("--worlds-per-seed", type=int, metavar="W",
       help="environments each seed trains in, stepped together (default 1, the paper's); every agent step adds "
-           "W transitions to the seed's replay and --env-steps counts all of them. Fastest with --env-backend mjx")
+           "W transitions to the seed's replay and --env-steps counts all of them")
     a("--updates-per-step", type=int, metavar="K",
       help="updates per agent step (default: --worlds-per-seed, i.e. one update per transition as the paper; "
            "fewer trades sample efficiency for speed)")

@@ -135,6 +135,10 @@ def test_mjx_training_run_writes_everything(tmp_path):
     row = dict(zip(cols, train[1].split(",")))
     assert int(row["n_updates"]) >= 20 and np.isfinite(float(row["critic_loss"]))
 
+    assert pool.render_config.samples_per_pixel == 3
+    assert MJXPool([cfg.replace(mjx_spp=1, eval_episodes=2)]).render_config.samples_per_pixel == 1  # --mjx-spp
+    with pytest.raises(ValueError, match="needs --env-backend mjx"):
+        cfg.replace(env_backend="dmc", mjx_spp=1).validate()
     two = MJXPool([cfg.replace(worlds_per_seed=2)])  # several worlds per seed: (seeds, worlds, ...)
     obs = two.reset()
     assert obs.shape == (1, 2, 84, 84, 9)

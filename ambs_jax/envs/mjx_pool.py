@@ -73,8 +73,9 @@ class MJXPool:
         require_warp()
         self.n, self.e, self.k = len(cfgs), int(cfg.eval_episodes), int(frame_stack)
         self.w = int(cfg.worlds_per_seed)
-        rc = render or render_config(cfg.task)
-        self.size = rc.size
+        spp = {} if cfg.mjx_spp is None else {"samples_per_pixel": cfg.mjx_spp}
+        rc = render or render_config(cfg.task, **spp)
+        self.size, self.render_config = rc.size, rc
         self.env, _, *self._train_fns = programs(cfg.task, cfg.action_repeat, self.n * self.w, self.k, rc)
         self._eval_fns = programs(cfg.task, cfg.action_repeat, self.n * self.e, self.k, rc)[2:]
         self.keys = [[jax.random.key(c.seed), jax.random.key(c.seed + EVAL_SEED_OFFSET)] for c in cfgs]
