@@ -39,3 +39,24 @@ def test_benchmark_quick(tmp_path):
     stages = {x["stage"]: x for x in r["stages"]}
     assert {"critic target", "critic loss + grad", "representation + model loss + grad"} <= set(stages)
     assert all(_pos(x["ms"]) for x in r["stages"])
+
+
+def test_bench_env_budget_json_and_replot(tmp_path):
+    """experiments.bench_env without compiling anything: a spent --budget-s skips every measurement (the JSON says
+    which), and --replot draws the bar plot of a results file."""
+    from experiments import bench_env
+
+    out = tmp_path / "env.json"
+    assert bench_env.main(["--tasks", "cartpole_swingup,cheetah_run", "--worlds", "8,4", "--worlds-first",
+                           "--budget-s", "-1", "--out", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["mjx"] == [] and r["variant"] == "task presets"
+    assert [(s["task"], s["worlds"]) for s in r["skipped"]] == [("cartpole_swingup", 8), ("cheetah_run", 8),
+                                                                  ("cartpole_swingup", 4), ("cheetah_run", 4)]
+    r["mjx"] = [{"task": t, "worlds": n, "agent_steps_per_s": 1000.0 * n} for t in ("cartpole_swingup", "cheetah_run")
+                for n in (4, 8)]
+    r["dmc"] = [{"task": "cheetah_run", "agent_steps_per_s": 500.0}]
+    out.write_text(json.dumps(r))
+    png = tmp_path / "env.png"
+    assert bench_env.main(["--replot", str(out), "--png", str(png)]) == 0
+    assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 5000
