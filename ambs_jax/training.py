@@ -6,6 +6,12 @@ Per agent step the host (1) gets the action (the policy's jitted `act`, or unifo
 immediately: JAX dispatch is asynchronous), (3) steps dm-control on the CPU while the device computes, and
 (4) dispatches the replay insertion of the new frame. The update samples before the new transition is added,
 the released code's order. Learner metrics are summed on the device and fetched once per episode.
+
+Several worlds per seed (`RunConfig.worlds_per_seed` W > 1): an agent step acts in all W worlds at once (one
+batched `act`), inserts their W transitions together (the replay's stride) and is followed by
+`updates_per_step` updates (default W, one per transition); env steps, the seed phase and the replay capacity
+count transitions of all worlds, so a W-world run and a one-world run of the same `env_steps` see the same
+amount of data.
 """
 from __future__ import annotations
 

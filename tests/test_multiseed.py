@@ -16,6 +16,9 @@ from ambs_jax.logging import read_csv
 from experiments import run
 from tests.conftest import tiny_config
 
+# one xdist worker runs this module: its tests share the module-scoped runs (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("multiseed")
+
 METRICS = ("critic_loss", "actor_loss", "representation_loss", "model_loss", "q1", "c", "alpha")
 
 

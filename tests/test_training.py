@@ -12,6 +12,9 @@ from ambs_jax.logging import read_csv
 from experiments import plot, run
 from tests.conftest import tiny_config
 
+# one xdist worker runs this module: its tests share the module-scoped runs (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("training")
+
 
 def tiny_run(tmp_path, **kw):
     base = dict(task="synthetic", seed=0, env_steps=240, seed_steps=40, batch_size=8, eval_every=80,

@@ -4,6 +4,8 @@ Each seed owns a `Group`: its training env and its evaluation envs. A pool calls
 every seed at once. `InProcessPool` calls them one after another (one seed, or envs that need no rendering);
 `ProcessPool` sends the call to every worker first and then collects the answers, so the seeds' physics and
 rendering run in parallel, each worker with its own GL context. Both return NumPy arrays with a leading seed axis.
+A seed's training env may be a `Worlds` (several envs stepped as one: `RunConfig.worlds_per_seed`); training
+observations, rewards and dones then have a second, world axis.
 
 Workers are started with the "spawn" method (forking a process that has initialised JAX or a GL context is
 unsafe); a worker builds its envs itself from the seed's `RunConfig` and never touches the accelerator.
