@@ -77,8 +77,10 @@ def test_matches_naive_buffer_with_wrap_around():
     assert hi == 39 and lo == 39 - 20 + K  # the K oldest slots (frames overwritten) are excluded
 
 
+# capacities from a few sizes: every new buffer shape compiles `add` again (~2 s each on CPU); the episode
+# lengths and the seed stay free
 @settings(max_examples=15, deadline=None)
-@given(st.integers(8, 40), st.lists(st.integers(3, 12), min_size=1, max_size=8), st.integers(0, 1000))
+@given(st.sampled_from([8, 13, 21, 40]), st.lists(st.integers(3, 12), min_size=1, max_size=8), st.integers(0, 1000))
 def test_property_random_episodes(capacity, lengths, seed):
     buf, ref = fill(capacity, lengths, seed, min_len=3)
     check_all(buf, ref)
