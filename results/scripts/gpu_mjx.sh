@@ -7,5 +7,5 @@
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader; date -u
-timeout 560 python -m experiments.bench_env --worlds 4096,1024,8192 --worlds-first --budget-s "${1:-420}" \
+timeout 440 python -m experiments.bench_env --worlds 4096,1024,8192 --worlds-first --budget-s "${1:-420}" \
   --dmc 300 --out "$OUT/env_mjx.json" 2>&1 | grep -E "^\[env\]|wrote|rror|Traceback" | tail -40
