@@ -234,13 +234,8 @@ def make_envs(cfg: RunConfig):
         if cfg.background != "none":
             raise ValueError("backgrounds need a dm-control task, not the synthetic one")
         kw = {"episode_agent_steps": cfg.episode_agent_steps}
-        if cfg.worlds_per_seed > 1:
-            train = Worlds([make_env(cfg.task, world_seed(cfg.seed, w), cfg.action_repeat, **kw)
-                            for w in range(cfg.worlds_per_seed)])
-        else:
-            train = make_env(cfg.task, cfg.seed, cfg.action_repeat, **kw)
-        return train, [make_env(cfg.task, cfg.seed + 10_000 + i, cfg.action_repeat, **kw)
-                       for i in range(cfg.eval_episodes)]
+        return (train_env(cfg, **kw),
+                [make_env(cfg.task, cfg.seed + 10_000 + i, cfg.action_repeat, **kw) for i in range(cfg.eval_episodes)])
     train_bg, eval_bgs = None, [None] * cfg.eval_episodes
     if cfg.background != "none":
         from ambs_jax.envs.backgrounds import make_background, make_backgrounds
@@ -251,14 +246,18 @@ def make_envs(cfg: RunConfig):
         eval_source = cfg.eval_background_source if cfg.eval_background_source is not None else cfg.background_source
         eval_bgs = [first_eval] + [make_background(cfg.background, "eval", eval_source, seed=cfg.seed + 10_000 + i)
                                    for i in range(1, cfg.eval_episodes)]
-    if cfg.worlds_per_seed > 1:  # clean backgrounds only (RunConfig.validate)
-        env = Worlds([make_env(cfg.task, world_seed(cfg.seed, w), cfg.action_repeat)
-                      for w in range(cfg.worlds_per_seed)])
-    else:
-        env = make_env(cfg.task, cfg.seed, cfg.action_repeat, background=train_bg)
+    env = train_env(cfg, background=train_bg)
     evals = [make_env(cfg.task, cfg.seed + 10_000 + i, cfg.action_repeat, background=bg)
              for i, bg in enumerate(eval_bgs)]
     return env, evals
+
+
+def train_env(cfg: RunConfig, **kw):
+    """The seed's training env: one, or a `Worlds` of cfg.worlds_per_seed envs (each its own env seed)."""
+    if cfg.worlds_per_seed == 1:
+        return make_env(cfg.task, cfg.seed, cfg.action_repeat, **kw)
+    return Worlds([make_env(cfg.task, world_seed(cfg.seed, w), cfg.action_repeat, **kw)
+                   for w in range(cfg.worlds_per_seed)])
 
 
 def world_seed(seed: int, w: int) -> int:
@@ -599,7 +598,8 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     totals = {"env_s": 0.0, "learner_wait_s": 0.0, "eval_s": 0.0, "checkpoint_s": 0.0, "agent_steps": 0,
               "steady_fps": [], "steady_env_ms": [], "steady_learner_ms": []}
     t_env = t_learn = 0.0
-    ep_return, ep_steps = np.zeros((n, W) if W > 1 else n), 0
+    per_env = (n, W) if W > 1 else (n,)  # the shape of the loop's per-env rewards (and returns)
+    ep_return, ep_steps = np.zeros(per_env), 0
     t_start_episode = time.time()
     wall0 = time.time() - loop["wall_time"]
     session_start = time.time()
@@ -709,7 +709,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                 loop["episode"] += W
                 acc = zero_acc(names, n, placement)
                 t_env = t_learn = 0.0
-                ep_return, ep_steps = np.zeros((n, W) if W > 1 else n), 0
+                ep_return, ep_steps = np.zeros(per_env), 0
                 if env_step >= loop["next_eval"]:
                     te = time.time()
                     run_eval()

@@ -178,13 +178,12 @@ def main(argv=None) -> int:
             Path(args.out).parent.mkdir(parents=True, exist_ok=True)
             Path(args.out).write_text(json.dumps(record, indent=2))
 
+    over = {"samples_per_pixel": args.spp, "shadows": False if args.no_shadows else None}  # None: the preset's
     for i, (task, n) in enumerate(pairs):
         if args.budget_s is not None and time.perf_counter() - start > args.budget_s:
             record["skipped"] = [{"task": t, "worlds": m} for t, m in pairs[i:]]
             print(f"[env] --budget-s {args.budget_s:.0f} s spent: {len(pairs) - i} measurements skipped", flush=True)
             break
-        over = {k: v for k, v in (("samples_per_pixel", args.spp), ("shadows", False if args.no_shadows else None))
-                if v is not None}
         r = time_mjx(task, n, args.iters, args.windows, args.warmup, over, args.physics_only)
         record["mjx"].append(r)
         print(f"[env] {task:>18s} mjx {n:>6d} worlds ({record['variant']}): {r['ms_per_call']:9.2f} ms per call = "

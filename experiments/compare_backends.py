@@ -37,8 +37,7 @@ def frames(task: str, seed: int, steps: int, size: int, spp: int | None = None):
     for _ in range(steps * env.action_repeat):
         dm.step(rng.uniform(spec.minimum, spec.maximum).astype(np.float32))
     ref = dm.physics.render(size, size, camera_id=0)
-    over = {} if spp is None else {"samples_per_pixel": spp}
-    renderer = MJXRenderer(env, 1, render_config(task, size=size, **over))
+    renderer = MJXRenderer(env, 1, render_config(task, size=size, samples_per_pixel=spp))
     state = jax.tree_util.tree_map(lambda x: x[None], env.from_dm_control(dm.physics))
     return ref, np.asarray(jax.jit(renderer)(state))[0]
 

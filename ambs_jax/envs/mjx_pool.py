@@ -73,9 +73,7 @@ class MJXPool:
         require_warp()
         self.n, self.e, self.k = len(cfgs), int(cfg.eval_episodes), int(frame_stack)
         self.w = int(cfg.worlds_per_seed)
-        spp = {} if cfg.mjx_spp is None else {"samples_per_pixel": cfg.mjx_spp}
-        rc = render or render_config(cfg.task, **spp)
-        self.size, self.render_config = rc.size, rc
+        self.render_config = rc = render or render_config(cfg.task, samples_per_pixel=cfg.mjx_spp)
         self.env, _, *self._train_fns = programs(cfg.task, cfg.action_repeat, self.n * self.w, self.k, rc)
         self._eval_fns = programs(cfg.task, cfg.action_repeat, self.n * self.e, self.k, rc)[2:]
         self.keys = [[jax.random.key(c.seed), jax.random.key(c.seed + EVAL_SEED_OFFSET)] for c in cfgs]
@@ -93,7 +91,8 @@ class MJXPool:
 
     # -- the pool interface (training.train) ----------------------------------------------------------------
     def spaces(self):
-        return (self.env.action_repeat, (self.size, self.size, 3 * self.k), self.env.action_dim,
+        size = self.render_config.size
+        return (self.env.action_repeat, (size, size, 3 * self.k), self.env.action_dim,
                 self.env.episode_agent_steps)
 
     def _per_seed(self, x):

@@ -49,7 +49,9 @@ TASK_RENDER = {"reacher_easy": {"specular": False}}  # per-task presets (see the
 
 
 def render_config(task: str, **overrides) -> RenderConfig:
-    return RenderConfig(**{**TASK_RENDER.get(task, {}), **overrides})
+    """The task's preset with `overrides` on top; an override of None keeps the preset's value."""
+    given = {k: v for k, v in overrides.items() if v is not None}
+    return RenderConfig(**{**TASK_RENDER.get(task, {}), **given})
 
 
 def require_warp():

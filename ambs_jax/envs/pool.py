@@ -60,6 +60,13 @@ class Group:
                 e.close()
 
 
+def stack_steps(out):
+    """[(obs, reward, done), ...] of several envs -> (obs, rewards float64, dones), each stacked on a new first
+    axis."""
+    return (np.stack([o for o, _, _ in out]), np.array([r for _, r, _ in out], np.float64),
+            np.array([d for _, _, d in out]))
+
+
 class Worlds:
     """W environments of one seed as one: reset() -> (W, ...) observations; step(actions (W, A)) -> (obs (W, ...),
     rewards (W,), dones (W,)). Their episodes have one fixed length, so they start and end together."""
@@ -74,9 +81,7 @@ class Worlds:
         return np.stack([e.reset() for e in self.envs])
 
     def step(self, actions):
-        out = [e.step(a) for e, a in zip(self.envs, actions)]
-        return (np.stack([o for o, _, _ in out]), np.array([r for _, r, _ in out], np.float64),
-                np.array([d for _, _, d in out]))
+        return stack_steps([e.step(a) for e, a in zip(self.envs, actions)])
 
     def get_rng_state(self):
         return [e.get_rng_state() for e in self.envs]
@@ -103,9 +108,7 @@ class _Pool:
         return np.stack(self._call("reset"))
 
     def step(self, actions):
-        out = self._call("step", [(a,) for a in actions])
-        return (np.stack([o for o, _, _ in out]), np.array([np.asarray(r) for _, r, _ in out], np.float64),
-                np.array([d for _, _, d in out]))
+        return stack_steps(self._call("step", [(a,) for a in actions]))
 
     def eval_reset(self) -> np.ndarray:
         return np.stack(self._call("eval_reset"))
