@@ -21,7 +21,7 @@ import numpy as np
 
 
 def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int, render_overrides=None,
-             physics_only: bool = False) -> dict:
+             physics_only: bool = False, physics: str = "jax") -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -33,7 +33,7 @@ def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int, render_ov
     if physics_only:  # the same worlds without pixels: what the render costs is the difference
         from ambs_jax.envs.mjx_env import MJXEnv
 
-        env = MJXEnv(task)
+        env = MJXEnv(task, physics=physics)
         vreset, vstep = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
         reset = lambda keys: (vreset(keys), jnp.zeros((), jnp.uint8))  # noqa: E731
 
@@ -41,7 +41,7 @@ def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int, render_ov
             states, r, d = vstep(states, actions)
             return states, states.t, r, d  # "stacks": something the step produced, to block on
     else:
-        env, _, reset, step = programs(task, None, n, 3, rc)
+        env, _, reset, step = programs(task, None, n, 3, rc, physics)
     states, stacks = reset(jax.random.split(jax.random.key(0), n))
     jax.block_until_ready(stacks)
     t_reset = time.perf_counter() - t0
@@ -62,7 +62,7 @@ def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int, render_ov
         jax.block_until_ready(stacks)
         per_call.append((time.perf_counter() - t0) / iters)
     ms = 1e3 * float(np.median(per_call))
-    return {"task": task, "worlds": n, "action_repeat": env.action_repeat, "ms_per_call": ms,
+    return {"task": task, "worlds": n, "action_repeat": env.action_repeat, "physics": physics, "ms_per_call": ms,
             "render": None if physics_only else dataclasses.asdict(rc),
             "agent_steps_per_s": n / (ms / 1e3), "env_steps_per_s": n * env.action_repeat / (ms / 1e3),
             "reset_compile_and_run_s": t_reset, "step_first_call_s": t_first,
@@ -141,6 +141,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-shadows", action="store_true", help="render without shadow rays")
     p.add_argument("--physics-only", action="store_true",
                    help="step the worlds without rendering (the render's cost is the difference)")
+    p.add_argument("--physics", choices=["jax", "warp"], default="jax",
+                   help="who runs the simulator steps (experiments.run --mjx-physics): MJX's JAX implementation "
+                        "(default) or MuJoCo Warp")
     p.add_argument("--png", default=None, help="bar plot of the results (PNG)")
     p.add_argument("--replot", metavar="JSON", default=None,
                    help="measure nothing: draw --png from a JSON this tool wrote earlier")
@@ -169,6 +172,8 @@ def main(argv=None) -> int:
     record["variant"] = ("physics only (no render)" if args.physics_only else
                          ", ".join([f"{args.spp}x{args.spp} rays per pixel"] * (args.spp is not None)
                                    + ["no shadows"] * args.no_shadows) or "task presets")
+    if args.physics != "jax":
+        record["variant"] += f", {args.physics} physics"
     pairs = [(t, n) for n in worlds for t in tasks] if args.worlds_first else [(t, n) for t in tasks for n in worlds]
     start = time.perf_counter()
     record["skipped"] = []
@@ -184,7 +189,7 @@ def main(argv=None) -> int:
             record["skipped"] = [{"task": t, "worlds": m} for t, m in pairs[i:]]
             print(f"[env] --budget-s {args.budget_s:.0f} s spent: {len(pairs) - i} measurements skipped", flush=True)
             break
-        r = time_mjx(task, n, args.iters, args.windows, args.warmup, over, args.physics_only)
+        r = time_mjx(task, n, args.iters, args.windows, args.warmup, over, args.physics_only, args.physics)
         record["mjx"].append(r)
         print(f"[env] {task:>18s} mjx {n:>6d} worlds ({record['variant']}): {r['ms_per_call']:9.2f} ms per call = "
               f"{r['agent_steps_per_s']:12,.0f} agent steps/s (first call {r['step_first_call_s']:.1f} s, reset "

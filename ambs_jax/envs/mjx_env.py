@@ -343,6 +343,18 @@ def check_task(task: str) -> None:
                          "(--env-backend dmc runs the others)")
 
 
+PHYSICS = ("jax", "warp")
+
+
+def check_physics(task: str, physics: str) -> None:
+    """ValueError unless `physics` is one MJXEnv steps `task` with."""
+    if physics not in PHYSICS:
+        raise ValueError(f"unknown mjx physics {physics!r}; one of {', '.join(PHYSICS)}")
+    if physics == "warp" and TASKS.get(task) and TASKS[task].world_model:
+        raise ValueError(f"{task} keeps per-world state in its model (reacher's target, which the finger collides "
+                         "with), which the Warp physics here cannot batch yet; use --mjx-physics jax")
+
+
 def load_model(task: str):
     """dm-control's MjModel of `task`, energy flag cleared (MJX refuses it; it never enters the dynamics)."""
     import importlib
@@ -380,15 +392,22 @@ class EnvState(struct.PyTreeNode):
 class MJXEnv:
     """N-world-ready MJX version of a dm-control task (pure `reset` / `step` / `auto_reset`; vmap for N)."""
 
-    def __init__(self, task: str, action_repeat: int | None = None):
+    def __init__(self, task: str, action_repeat: int | None = None, physics: str = "jax"):
         ensure_gl_backend()  # before the first mujoco import (see load_model)
         from mujoco import mjx
 
-        self.task = task
+        check_physics(task, physics)
+        self.task, self.physics = task, physics
         self.mj_model = load_model(task)  # refuses tasks without a definition here
         self.taskdef = TASKS[task]
         self.n_sub_steps = control_sub_steps(task)
         self.model = mjx.put_model(self.mj_model)
+        if physics == "warp":  # the simulator steps run in MuJoCo Warp; resets and kinematics stay in JAX
+            from ambs_jax.envs.mjx_render import require_warp
+
+            require_warp()
+            self.warp_model = mjx.put_model(self.mj_model, impl="warp")
+            self.warp_template = mjx.make_data(self.mj_model, impl="warp")
         self.action_repeat = int(action_repeat or ACTION_REPEAT.get(task, DEFAULT_ACTION_REPEAT))
         if self.action_repeat < 1:
             raise ValueError(f"action_repeat must be >= 1, got {action_repeat}")
@@ -455,11 +474,31 @@ class MJXEnv:
         from mujoco import mjx
 
         d = d.replace(ctrl=action.astype(d.ctrl.dtype))
+        if self.physics == "warp":
+            return _kinematics(m, self._warp_steps(d))
         if self.n_sub_steps == 1:
             d = mjx.step(m, d)
         else:
             d = jax.lax.fori_loop(0, self.n_sub_steps, lambda _, x: mjx.step(m, x), d)
         return _kinematics(m, d)
+
+    def _warp_steps(self, d):
+        """`n_sub_steps` mj_steps of JAX data `d` in MuJoCo Warp. mj_step reads only the physics state (time,
+        qpos, qvel, act, ctrl, the solver's warm start; no mocap bodies or applied forces in these tasks), so each
+        step starts from the Warp template with that state written in and hands the same fields back. Warp's
+        per-world fields must not gain a batch axis they do not have, so nothing else of its data is carried."""
+        from mujoco import mjx
+
+        def one(state):
+            w = self.warp_template.replace(time=state[0], qpos=state[1], qvel=state[2], act=state[3],
+                                           qacc_warmstart=state[4], ctrl=d.ctrl)
+            w = mjx.step(self.warp_model, w)
+            return (w.time, w.qpos, w.qvel, w.act, w.qacc_warmstart)
+
+        state = (d.time, d.qpos, d.qvel, d.act, d.qacc_warmstart)
+        state = one(state) if self.n_sub_steps == 1 else jax.lax.fori_loop(
+            0, self.n_sub_steps, lambda _, x: one(x), state)
+        return d.replace(time=state[0], qpos=state[1], qvel=state[2], act=state[3], qacc_warmstart=state[4])
 
     def step(self, state: EnvState, action) -> tuple[EnvState, jax.Array, jax.Array]:
         """One agent step: `action_repeat` environment steps (stopping at the time limit), rewards summed.

@@ -35,7 +35,7 @@ def _pushed(stack, frame):
 
 
 @functools.lru_cache(maxsize=8)
-def programs(task: str, action_repeat: int | None, n_worlds: int, frame_stack: int, render):
+def programs(task: str, action_repeat: int | None, n_worlds: int, frame_stack: int, render, physics: str = "jax"):
     """(env, renderer, reset, step) for `n_worlds` worlds of `task`, jitted; cached, so pools of the same shapes
     (a resumed run, evaluation worlds as many as the training ones, tests) share one compilation.
     reset(keys (n,)) -> (states, stacks (n, H, W, 3k) uint8); step(states, stacks, actions (n, A), live (n,)) ->
@@ -43,7 +43,7 @@ def programs(task: str, action_repeat: int | None, n_worlds: int, frame_stack: i
     from ambs_jax.envs import mjx_env
     from ambs_jax.envs.mjx_render import MJXRenderer
 
-    env = mjx_env.MJXEnv(task, action_repeat)
+    env = mjx_env.MJXEnv(task, action_repeat, physics)
     renderer = MJXRenderer(env, n_worlds, render)
 
     def reset(keys):
@@ -67,6 +67,7 @@ class MJXPool:
 
         cfg = cfgs[0]
         mjx_env.check_task(cfg.task)
+        mjx_env.check_physics(cfg.task, cfg.mjx_physics)
         if cfg.background != "none":
             raise ValueError(f"--env-backend mjx renders clean backgrounds only, not --background {cfg.background}; "
                              "use --env-backend dmc for distracting backgrounds")
@@ -74,8 +75,9 @@ class MJXPool:
         self.n, self.e, self.k = len(cfgs), int(cfg.eval_episodes), int(frame_stack)
         self.w = int(cfg.worlds_per_seed)
         self.render_config = rc = render or render_config(cfg.task, samples_per_pixel=cfg.mjx_spp)
-        self.env, _, *self._train_fns = programs(cfg.task, cfg.action_repeat, self.n * self.w, self.k, rc)
-        self._eval_fns = programs(cfg.task, cfg.action_repeat, self.n * self.e, self.k, rc)[2:]
+        build = lambda n: programs(cfg.task, cfg.action_repeat, n, self.k, rc, cfg.mjx_physics)  # noqa: E731
+        self.env, _, *self._train_fns = build(self.n * self.w)
+        self._eval_fns = build(self.n * self.e)[2:]
         self.keys = [[jax.random.key(c.seed), jax.random.key(c.seed + EVAL_SEED_OFFSET)] for c in cfgs]
         self._train = self._eval = None  # (EnvState batch, frame stacks) / EnvState batch
         self._all_live = jnp.ones((self.n * self.w,), bool)  # the training worlds always step

@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
-# What bounds the mjx env on the GPU: cheetah_run and walker_walk at 4,096 worlds without rendering, and rendered
-# with 1 ray per pixel (the preset: 3x3, shadows). Needs the warp-carrying set-up (see gpu_mjx.sh).
-# usage: bash results/scripts/gpu_mjx_bound.sh
+# What bounds the mjx env on the GPU, at 4,096 worlds for cheetah_run, walker_walk and ball_in_cup_catch: the
+# physics alone in MJX's JAX implementation and in MuJoCo Warp (--physics warp), the preset render (3x3 rays,
+# shadows) on Warp physics, and 1 ray per pixel on JAX physics. Needs the warp-carrying set-up (see gpu_mjx.sh).
+# usage: bash results/scripts/gpu_mjx_bound.sh [BUDGET_S_PER_VARIANT]
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name --format=csv,noheader; date -u
-for v in physics "--spp 1" "--spp 1 --no-shadows"; do
-  flag=$v; [ "$v" = physics ] && flag=--physics-only
+b=${1:-90}
+for v in "--physics-only" "--physics-only --physics warp" "--physics warp" "--spp 1"; do
   tag=$(echo "$v" | tr -d ' -')
-  timeout 100 python -m experiments.bench_env --tasks cheetah_run,walker_walk --worlds 4096 $flag \
-    --out "$OUT/env_mjx_$tag.json" 2>&1 | grep -E "^\[env\]|rror|Traceback"
+  timeout $((b + 45)) python -m experiments.bench_env --tasks cheetah_run,walker_walk,ball_in_cup_catch \
+    --worlds 4096 --iters 5 --windows 3 --warmup 1 --budget-s "$b" $v --out "$OUT/env_mjx_$tag.json" 2>&1 \
+    | grep -E "^\[env\]|rror|Traceback"
 done
