@@ -11,6 +11,10 @@ others 1), followed, as its "legacy" ``physics.step()`` does, by the position an
 so the reward reads the state the step lands in. An agent step repeats the action ``action_repeat`` times and sums
 the rewards (as `ambs_jax.envs.dmc.DMCEnv`); an episode is 1,000 environment steps.
 
+``MJXEnv(task, physics="warp")`` (``experiments.run --mjx-physics warp``) runs the simulator steps in MuJoCo Warp
+instead, the library the renderer already uses; resets (rare) and the kinematics after a step stay in JAX, so a
+world's state is the same JAX data either way. Not for reacher_easy yet: its target lives in the model.
+
 Everything is a pure function of an immutable `EnvState`; batch worlds with ``jax.vmap``:
 
     env = MJXEnv("cheetah_run")

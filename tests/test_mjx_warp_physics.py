@@ -1,0 +1,60 @@
+"""`--mjx-physics warp` (issue 11): the mjx backend's simulator steps in MuJoCo Warp (on its CPU device here)
+instead of MJX's JAX implementation. Resets and the kinematics a reward reads stay in JAX, so only the steps are
+checked: the same random-action rollouts against dm-control as tests/test_mjx_env.py, with its horizons and
+tolerances (Warp's float32 stays closer to MuJoCo than JAX's: 1e-6 to 4e-6 in qpos over these horizons)."""
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ambs_jax.envs import ensure_gl_backend, mjx_env
+from ambs_jax.envs.dmc import split_task_name
+
+HORIZON = {"cheetah_run": 50, "walker_walk": 7, "ball_in_cup_catch": 25}  # contacts, 10 sub-steps, a tendon
+
+
+@pytest.mark.parametrize("task", list(HORIZON))
+def test_warp_physics_rollout_matches_dm_control(task):
+    from dm_control import suite
+
+    ensure_gl_backend()
+    env = mjx_env.MJXEnv(task, physics="warp")
+    step = jax.jit(env.step)
+    dm = suite.load(*split_task_name(task), task_kwargs={"random": 3})
+    dm.reset()
+    state = env.from_dm_control(dm.physics)
+    rng = np.random.default_rng(0)
+    for i in range(HORIZON[task]):
+        a = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
+        r_dm = sum(dm.step(a).reward for _ in range(env.action_repeat))
+        state, r, done = step(state, jnp.asarray(a))
+        assert r.dtype == jnp.float32 and r.shape == () and not bool(done)
+        np.testing.assert_allclose(np.asarray(state.data.qpos), dm.physics.data.qpos, atol=1e-4, err_msg=f"step {i}")
+        assert abs(float(r) - r_dm) < 1e-5, (i, float(r), r_dm)
+    if task == "walker_walk":  # batched worlds: each as it would be alone, and they differ
+        n = 4
+        states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), n))
+        actions = jnp.linspace(-1.0, 1.0, n)[:, None] * jnp.ones((n, env.action_dim))
+        batched, rewards, _ = jax.jit(jax.vmap(env.step))(states, actions)
+        chex.assert_shape([batched.data.qpos, rewards], [(n, env.mj_model.nq), (n,)])
+        one, r1, _ = step(jax.tree_util.tree_map(lambda x: x[2], states), actions[2])
+        np.testing.assert_allclose(np.asarray(one.data.qpos), np.asarray(batched.data.qpos[2]), atol=1e-6)
+        np.testing.assert_allclose(float(r1), float(rewards[2]), atol=1e-6)
+        assert not np.allclose(np.asarray(batched.data.qpos[0]), np.asarray(batched.data.qpos[3]))
+
+
+def test_warp_physics_is_chosen_and_refused_clearly(tmp_path):
+    from ambs_jax.config import RunConfig
+    from ambs_jax.envs.mjx_pool import MJXPool
+
+    cfg = RunConfig(task="cartpole_swingup", env_backend="mjx", mjx_physics="warp", log_dir=str(tmp_path))
+    assert MJXPool([cfg.validate()]).env.physics == "warp"
+    with pytest.raises(ValueError, match="needs --env-backend mjx"):
+        cfg.replace(env_backend="dmc").validate()
+    with pytest.raises(ValueError, match="must be jax or warp"):
+        cfg.replace(mjx_physics="mujoco").validate()
+    with pytest.raises(ValueError, match="reacher's target"):
+        MJXPool([cfg.replace(task="reacher_easy")])
+    with pytest.raises(ValueError, match="unknown mjx physics"):
+        mjx_env.MJXEnv("cheetah_run", physics="c")
