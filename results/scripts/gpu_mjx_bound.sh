@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# What bounds the mjx env on the GPU, at 4,096 worlds for cheetah_run, walker_walk and ball_in_cup_catch: the
+# What bounds the mjx env on the GPU, at 4,096 worlds for walker_walk, cheetah_run and ball_in_cup_catch (in that order, as far as the budget goes): the
 # physics alone in MJX's JAX implementation and in MuJoCo Warp (--physics warp), the preset render (3x3 rays,
 # shadows) on Warp physics, and 1 ray per pixel on JAX physics. Needs the warp-carrying set-up (see gpu_mjx.sh).
 # usage: bash results/scripts/gpu_mjx_bound.sh [BUDGET_S_PER_VARIANT]
@@ -9,7 +9,7 @@ nvidia-smi --query-gpu=name --format=csv,noheader; date -u
 b=${1:-90}
 for v in "--physics-only" "--physics-only --physics warp" "--physics warp" "--spp 1"; do
   tag=$(echo "$v" | tr -d ' -')
-  timeout $((b + 45)) python -m experiments.bench_env --tasks cheetah_run,walker_walk,ball_in_cup_catch \
+  timeout $((b + 45)) python -m experiments.bench_env --tasks walker_walk,cheetah_run,ball_in_cup_catch \
     --worlds 4096 --iters 5 --windows 3 --warmup 1 --budget-s "$b" $v --out "$OUT/env_mjx_$tag.json" 2>&1 \
     | grep -E "^\[env\]|rror|Traceback"
 done
