@@ -83,25 +83,29 @@ def test_unknown_task_is_refused():
         mjx_env.MJXEnv("hopper_hop")
 
 
-@pytest.mark.parametrize("task", list(HORIZON))
-def test_random_action_rollout_matches_dm_control(task, envs):
+def assert_rollout_matches_dm_control(env, step, horizon: int):
     """From dm-control's own reset state, the same random actions: qpos within 1e-4, summed rewards within 1e-5."""
     from dm_control import suite
 
     ensure_gl_backend()
-    env, step = envs[task].env, envs[task].step
+    task = env.task
     dm = suite.load(*split_task_name(task), task_kwargs={"random": 3})
     dm.reset()
     state = env.from_dm_control(dm.physics)
     rng = np.random.default_rng(0)
-    for i in range(HORIZON[task]):
+    for i in range(horizon):
         a = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
         r_dm = sum(dm.step(a).reward for _ in range(env.action_repeat))
         state, r, done = step(state, jnp.asarray(a))
         assert r.dtype == jnp.float32 and r.shape == () and not bool(done)
         np.testing.assert_allclose(np.asarray(state.data.qpos), dm.physics.data.qpos, atol=1e-4, err_msg=f"step {i}")
         assert abs(float(r) - r_dm) < 1e-5, (i, float(r), r_dm)
-    assert int(state.t) == HORIZON[task] * env.action_repeat
+    assert int(state.t) == horizon * env.action_repeat
+
+
+@pytest.mark.parametrize("task", list(HORIZON))
+def test_random_action_rollout_matches_dm_control(task, envs):
+    assert_rollout_matches_dm_control(envs[task].env, envs[task].step, HORIZON[task])
 
 
 def test_time_limit_stops_at_1000_env_steps(envs):

@@ -8,30 +8,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ambs_jax.envs import ensure_gl_backend, mjx_env
-from ambs_jax.envs.dmc import split_task_name
+from ambs_jax.envs import mjx_env
+from tests.test_mjx_env import HORIZON, assert_rollout_matches_dm_control
 
-HORIZON = {"cheetah_run": 50, "walker_walk": 7, "ball_in_cup_catch": 25}  # contacts, 10 sub-steps, a tendon
+WARP_TASKS = ["cheetah_run", "walker_walk", "ball_in_cup_catch"]  # contacts, 10 sub-steps, a tendon
 
 
-@pytest.mark.parametrize("task", list(HORIZON))
+@pytest.mark.parametrize("task", WARP_TASKS)
 def test_warp_physics_rollout_matches_dm_control(task):
-    from dm_control import suite
-
-    ensure_gl_backend()
     env = mjx_env.MJXEnv(task, physics="warp")
     step = jax.jit(env.step)
-    dm = suite.load(*split_task_name(task), task_kwargs={"random": 3})
-    dm.reset()
-    state = env.from_dm_control(dm.physics)
-    rng = np.random.default_rng(0)
-    for i in range(HORIZON[task]):
-        a = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
-        r_dm = sum(dm.step(a).reward for _ in range(env.action_repeat))
-        state, r, done = step(state, jnp.asarray(a))
-        assert r.dtype == jnp.float32 and r.shape == () and not bool(done)
-        np.testing.assert_allclose(np.asarray(state.data.qpos), dm.physics.data.qpos, atol=1e-4, err_msg=f"step {i}")
-        assert abs(float(r) - r_dm) < 1e-5, (i, float(r), r_dm)
+    assert_rollout_matches_dm_control(env, step, HORIZON[task])
     if task == "walker_walk":  # batched worlds: each as it would be alone, and they differ
         n = 4
         states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), n))
