@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
            "several times faster with harder edges: README)")
     a("--mjx-physics", choices=["jax", "warp"],
       help="mjx backend: the simulator steps in MJX's JAX implementation (default) or in MuJoCo Warp (faster on a "
-           "GPU for contact-rich tasks; not reacher_easy yet)")
+           "GPU for contact-rich tasks; resets and kinematics stay in JAX)")
     a("--worlds-per-seed", type=int, metavar="W",
       help="environments each seed trains in, stepped together (default 1, the paper's); every agent step adds "
            "W transitions to the seed's replay and --env-steps counts all of them")

@@ -1,7 +1,9 @@
 """`--mjx-physics warp` (issue 11): the mjx backend's simulator steps in MuJoCo Warp (on its CPU device here)
 instead of MJX's JAX implementation. Resets and the kinematics a reward reads stay in JAX, so only the steps are
 checked: the same random-action rollouts against dm-control as tests/test_mjx_env.py, with its horizons and
-tolerances (Warp's float32 stays closer to MuJoCo than JAX's: 1e-6 to 4e-6 in qpos over these horizons)."""
+tolerances (Warp's float32 stays closer to MuJoCo than JAX's: 1e-6 to 4e-6 in qpos over these horizons). Reacher's
+target, which dm-control moves in the model every episode, is read only by the reward and the pictures (reacher
+disables contacts), both computed in JAX with the world's own model, so its rollout checks that too."""
 import chex
 import jax
 import jax.numpy as jnp
@@ -11,10 +13,7 @@ import pytest
 from ambs_jax.envs import mjx_env
 from tests.test_mjx_env import HORIZON, assert_rollout_matches_dm_control
 
-WARP_TASKS = ["cheetah_run", "walker_walk", "ball_in_cup_catch"]  # contacts, 10 sub-steps, a tendon
-
-
-@pytest.mark.parametrize("task", WARP_TASKS)
+@pytest.mark.parametrize("task", list(HORIZON))
 def test_warp_physics_rollout_matches_dm_control(task):
     env = mjx_env.MJXEnv(task, physics="warp")
     step = jax.jit(env.step)
@@ -41,7 +40,6 @@ def test_warp_physics_is_chosen_and_refused_clearly(tmp_path):
         cfg.replace(env_backend="dmc").validate()
     with pytest.raises(ValueError, match="must be jax or warp"):
         cfg.replace(mjx_physics="mujoco").validate()
-    with pytest.raises(ValueError, match="reacher's target"):
-        MJXPool([cfg.replace(task="reacher_easy")])
+    assert MJXPool([cfg.replace(task="reacher_easy")]).env.physics == "warp"  # its target: reward + pictures only
     with pytest.raises(ValueError, match="unknown mjx physics"):
         mjx_env.MJXEnv("cheetah_run", physics="c")

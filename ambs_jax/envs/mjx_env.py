@@ -13,7 +13,8 @@ the rewards (as `ambs_jax.envs.dmc.DMCEnv`); an episode is 1,000 environment ste
 
 ``MJXEnv(task, physics="warp")`` (``experiments.run --mjx-physics warp``) runs the simulator steps in MuJoCo Warp
 instead, the library the renderer already uses; resets (rare) and the kinematics after a step stay in JAX, so a
-world's state is the same JAX data either way. Not for reacher_easy yet: its target lives in the model.
+world's state is the same JAX data either way. (Reacher's per-world target lives in the model, which Warp shares
+across worlds; reacher disables contacts, so only its reward and pictures read the target, both in JAX.)
 
 Everything is a pure function of an immutable `EnvState`; batch worlds with ``jax.vmap``:
 
@@ -354,9 +355,6 @@ def check_physics(task: str, physics: str) -> None:
     """ValueError unless `physics` is one MJXEnv steps `task` with."""
     if physics not in PHYSICS:
         raise ValueError(f"unknown mjx physics {physics!r}; one of {', '.join(PHYSICS)}")
-    if physics == "warp" and TASKS.get(task) and TASKS[task].world_model:
-        raise ValueError(f"{task} keeps per-world state in its model (reacher's target, which the finger collides "
-                         "with), which the Warp physics here cannot batch yet; use --mjx-physics jax")
 
 
 def load_model(task: str):
@@ -407,9 +405,16 @@ class MJXEnv:
         self.n_sub_steps = control_sub_steps(task)
         self.model = mjx.put_model(self.mj_model)
         if physics == "warp":  # the simulator steps run in MuJoCo Warp; resets and kinematics stay in JAX
+            import mujoco
+
             from ambs_jax.envs.mjx_render import require_warp
 
             require_warp()
+            if self.taskdef.world_model and not self.mj_model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT:
+                # Warp steps every world with the shared model; reacher's per-world target (model state) is safe
+                # only because reacher disables contacts, so nothing but its reward and pictures read it
+                raise ValueError(f"{task} keeps per-world state in its model and has contacts, which the Warp "
+                                 "physics here steps with one shared model; use --mjx-physics jax")
             self.warp_model = mjx.put_model(self.mj_model, impl="warp")
             self.warp_template = mjx.make_data(self.mj_model, impl="warp")
         self.action_repeat = int(action_repeat or ACTION_REPEAT.get(task, DEFAULT_ACTION_REPEAT))
