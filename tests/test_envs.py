@@ -145,6 +145,7 @@ def test_renderer_pixels_equal_physics_render(cheetah):
 
 
 def test_action_validation_and_mapping(cheetah):
+    cheetah.reset()  # the module's env may not have been reset yet: xdist spreads this module's tests over workers
     with pytest.raises(ValueError, match=r"shape \(6,\)"):
         cheetah.step(np.zeros(5))
     with pytest.raises(ValueError, match="shape"):
