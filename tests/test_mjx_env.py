@@ -101,6 +101,7 @@ def assert_rollout_matches_dm_control(env, step, horizon: int):
         np.testing.assert_allclose(np.asarray(state.data.qpos), dm.physics.data.qpos, atol=1e-4, err_msg=f"step {i}")
         assert abs(float(r) - r_dm) < 1e-5, (i, float(r), r_dm)
     assert int(state.t) == horizon * env.action_repeat
+    return state
 
 
 @pytest.mark.parametrize("task", list(HORIZON))

@@ -24,10 +24,10 @@ WARP_TASKS = ["walker_walk", "ball_in_cup_catch", "reacher_easy"]
 def test_warp_physics_rollout_matches_dm_control(task):
     env = mjx_env.MJXEnv(task, physics="warp")
     step = jax.jit(env.step)
-    assert_rollout_matches_dm_control(env, step, HORIZON[task])
-    if task == "walker_walk":  # batched worlds: each as it would be alone, and they differ
+    state = assert_rollout_matches_dm_control(env, step, HORIZON[task])
+    if task == "walker_walk":  # batched worlds, from the rollout's last state: each as it would be alone
         n = 4
-        states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), n))
+        states = jax.tree_util.tree_map(lambda x: jnp.stack([x] * n), state)
         actions = jnp.linspace(-1.0, 1.0, n)[:, None] * jnp.ones((n, env.action_dim))
         batched, rewards, _ = jax.jit(jax.vmap(env.step))(states, actions)
         chex.assert_shape([batched.data.qpos, rewards], [(n, env.mj_model.nq), (n,)])
