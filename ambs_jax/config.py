@@ -169,6 +169,7 @@ def to_dict(cfg) -> dict:
 
 
 ENV_BACKENDS = ("dmc", "mjx")
+MJX_PHYSICS = ("jax", "warp")  # who steps the mjx backend's simulator
 
 
 @dataclass(frozen=True)
@@ -220,7 +221,7 @@ class RunConfig:
     pictures; 1 renders several times faster with harder edges; README)"""
     mjx_physics: str = "jax"
     """mjx backend: who runs the simulator steps: jax (MJX's JAX implementation) or warp (MuJoCo Warp, the
-    ray tracer's library; faster on a GPU for contact-rich tasks; resets and kinematics stay in JAX)"""
+    ray tracer's library; resets and kinematics stay in JAX; not yet measured on a GPU: README)"""
     worlds_per_seed: int = 1
     """environments each seed trains in, stepped together (their episodes in lockstep); every agent step puts
     one transition per world into the seed's replay, and env_steps counts the steps of all of them"""
@@ -250,8 +251,8 @@ class RunConfig:
                              "--env-backend mjx (dm-control renders with OpenGL)")
         if self.mjx_spp is not None and self.mjx_spp < 1:
             raise ValueError(f"mjx_spp={self.mjx_spp} must be >= 1 (rays per pixel side)")
-        if self.mjx_physics not in ("jax", "warp"):
-            raise ValueError(f"mjx_physics={self.mjx_physics!r} must be jax or warp")
+        if self.mjx_physics not in MJX_PHYSICS:
+            raise ValueError(f"mjx_physics={self.mjx_physics!r} must be one of {', '.join(MJX_PHYSICS)}")
         if self.mjx_physics != "jax" and self.env_backend != "mjx":
             raise ValueError(f"--mjx-physics {self.mjx_physics} chooses the mjx backend's simulator: it needs "
                              "--env-backend mjx (dm-control simulates with MuJoCo itself)")

@@ -119,6 +119,8 @@ def plot(record: dict, path) -> None:
 
 
 def main(argv=None) -> int:
+    from ambs_jax.config import MJX_PHYSICS
+
     p = argparse.ArgumentParser(prog="python -m experiments.bench_env", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", default="cartpole_swingup,finger_spin,cheetah_run,walker_walk,reacher_easy,"
@@ -141,7 +143,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-shadows", action="store_true", help="render without shadow rays")
     p.add_argument("--physics-only", action="store_true",
                    help="step the worlds without rendering (the render's cost is the difference)")
-    p.add_argument("--physics", choices=["jax", "warp"], default="jax",
+    p.add_argument("--physics", choices=MJX_PHYSICS, default="jax",
                    help="who runs the simulator steps (experiments.run --mjx-physics): MJX's JAX implementation "
                         "(default) or MuJoCo Warp")
     p.add_argument("--png", default=None, help="bar plot of the results (PNG)")

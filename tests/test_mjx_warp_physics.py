@@ -45,7 +45,7 @@ def test_warp_physics_is_chosen_and_refused_clearly(tmp_path):
     assert MJXPool([cfg.validate()]).env.physics == "warp"
     with pytest.raises(ValueError, match="needs --env-backend mjx"):
         cfg.replace(env_backend="dmc").validate()
-    with pytest.raises(ValueError, match="must be jax or warp"):
+    with pytest.raises(ValueError, match="must be one of jax, warp"):
         cfg.replace(mjx_physics="mujoco").validate()
     assert MJXPool([cfg.replace(task="reacher_easy")]).env.physics == "warp"  # its target: reward + pictures only
     with pytest.raises(ValueError, match="unknown mjx physics"):

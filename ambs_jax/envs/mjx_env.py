@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from ambs_jax.config import MJX_PHYSICS
 from ambs_jax.envs.dmc import (ACTION_REPEAT, DEFAULT_ACTION_REPEAT, SUITE_EPISODE_SIM_STEPS, ensure_gl_backend,
                                split_task_name)
 
@@ -348,15 +349,6 @@ def check_task(task: str) -> None:
                          "(--env-backend dmc runs the others)")
 
 
-PHYSICS = ("jax", "warp")
-
-
-def check_physics(task: str, physics: str) -> None:
-    """ValueError unless `physics` is one MJXEnv steps `task` with."""
-    if physics not in PHYSICS:
-        raise ValueError(f"unknown mjx physics {physics!r}; one of {', '.join(PHYSICS)}")
-
-
 def load_model(task: str):
     """dm-control's MjModel of `task`, energy flag cleared (MJX refuses it; it never enters the dynamics)."""
     import importlib
@@ -398,7 +390,8 @@ class MJXEnv:
         ensure_gl_backend()  # before the first mujoco import (see load_model)
         from mujoco import mjx
 
-        check_physics(task, physics)
+        if physics not in MJX_PHYSICS:
+            raise ValueError(f"unknown mjx physics {physics!r}; one of {', '.join(MJX_PHYSICS)}")
         self.task, self.physics = task, physics
         self.mj_model = load_model(task)  # refuses tasks without a definition here
         self.taskdef = TASKS[task]

@@ -67,7 +67,6 @@ class MJXPool:
 
         cfg = cfgs[0]
         mjx_env.check_task(cfg.task)
-        mjx_env.check_physics(cfg.task, cfg.mjx_physics)
         if cfg.background != "none":
             raise ValueError(f"--env-backend mjx renders clean backgrounds only, not --background {cfg.background}; "
                              "use --env-backend dmc for distracting backgrounds")
