@@ -54,7 +54,7 @@ def main(argv=None) -> int:
                    help="N x N rays per pixel instead of the preset's 3 x 3 (experiments.run --mjx-spp)")
     args = p.parse_args(argv)
     from ambs_jax.envs import ensure_gl_backend
-    from ambs_jax.envs.mjx_render import warp_error
+    from ambs_jax.envs.mjx_render import render_config, warp_error
 
     ensure_gl_backend()
     if missing := warp_error():
@@ -74,9 +74,10 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    spp = render_config(tasks[0], samples_per_pixel=args.spp).samples_per_pixel  # the flag's, else the preset's
     record = {"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": "python -m experiments.compare_backends "
               + " ".join(argv if argv is not None else sys.argv[1:]), "seed": args.seed, "steps": args.steps,
-              "size": args.size, "samples_per_pixel": args.spp or 3, "mean_abs_diff": {}}
+              "size": args.size, "samples_per_pixel": spp, "mean_abs_diff": {}}
     fig, axes = plt.subplots(3, len(tasks), figsize=(2.0 * len(tasks), 6.6), squeeze=False)
     for j, task in enumerate(tasks):
         ref, img = frames(task, args.seed, args.steps, args.size, args.spp)
@@ -93,7 +94,6 @@ def main(argv=None) -> int:
                 ax.set_ylabel(label, fontsize=8)
         axes[0, j].set_title(task, fontsize=9)
         axes[2, j].set_xlabel(f"mean {record['mean_abs_diff'][task]:.3f}", fontsize=8)
-    spp = args.spp or 3
     fig.suptitle(f"the same states, {args.size}x{args.size}, camera 0, mjx with {spp}x{spp} rays per pixel "
                  f"(dm-control seed {args.seed}, {args.steps} random agent steps)", fontsize=10)
     fig.tight_layout()

@@ -388,6 +388,7 @@ class MJXEnv:
 
     def __init__(self, task: str, action_repeat: int | None = None, physics: str = "jax"):
         ensure_gl_backend()  # before the first mujoco import (see load_model)
+        import mujoco
         from mujoco import mjx
 
         if physics not in MJX_PHYSICS:
@@ -398,8 +399,6 @@ class MJXEnv:
         self.n_sub_steps = control_sub_steps(task)
         self.model = mjx.put_model(self.mj_model)
         if physics == "warp":  # the simulator steps run in MuJoCo Warp; resets and kinematics stay in JAX
-            import mujoco
-
             from ambs_jax.envs.mjx_render import require_warp
 
             require_warp()
@@ -422,8 +421,6 @@ class MJXEnv:
         lim = [j for j in range(mm.njnt) if mm.jnt_limited[j]]
         self.joint_ranges = (jnp.asarray(mm.jnt_range[lim, 0], jnp.float32),
                              jnp.asarray(mm.jnt_range[lim, 1], jnp.float32))
-        import mujoco
-
         self.torso_body = max(0, mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_BODY, "torso"))
         hinge_joint = mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_JOINT, "hinge")
         self.finger_hinge_dof = int(mm.jnt_dofadr[hinge_joint]) if hinge_joint >= 0 else -1
@@ -476,31 +473,24 @@ class MJXEnv:
         from mujoco import mjx
 
         d = d.replace(ctrl=action.astype(d.ctrl.dtype))
-        if self.physics == "warp":
-            return _kinematics(m, self._warp_steps(d))
+        sub_step = self._warp_step if self.physics == "warp" else (lambda x: mjx.step(m, x))
         if self.n_sub_steps == 1:
-            d = mjx.step(m, d)
+            d = sub_step(d)
         else:
-            d = jax.lax.fori_loop(0, self.n_sub_steps, lambda _, x: mjx.step(m, x), d)
+            d = jax.lax.fori_loop(0, self.n_sub_steps, lambda _, x: sub_step(x), d)
         return _kinematics(m, d)
 
-    def _warp_steps(self, d):
-        """`n_sub_steps` mj_steps of JAX data `d` in MuJoCo Warp. mj_step reads only the physics state (time,
-        qpos, qvel, act, ctrl, the solver's warm start; no mocap bodies or applied forces in these tasks), so each
-        step starts from the Warp template with that state written in and hands the same fields back. Warp's
-        per-world fields must not gain a batch axis they do not have, so nothing else of its data is carried."""
+    def _warp_step(self, d):
+        """One mj_step of JAX data `d` in MuJoCo Warp. mj_step reads only the physics state (time, qpos, qvel, act,
+        ctrl, the solver's warm start; no mocap bodies or applied forces in these tasks), so the step starts from
+        the Warp template with that state written in and hands the same fields back. Warp's per-world fields must
+        not gain a batch axis they do not have, so nothing else of its data is carried."""
         from mujoco import mjx
 
-        def one(state):
-            w = self.warp_template.replace(time=state[0], qpos=state[1], qvel=state[2], act=state[3],
-                                           qacc_warmstart=state[4], ctrl=d.ctrl)
-            w = mjx.step(self.warp_model, w)
-            return (w.time, w.qpos, w.qvel, w.act, w.qacc_warmstart)
-
-        state = (d.time, d.qpos, d.qvel, d.act, d.qacc_warmstart)
-        state = one(state) if self.n_sub_steps == 1 else jax.lax.fori_loop(
-            0, self.n_sub_steps, lambda _, x: one(x), state)
-        return d.replace(time=state[0], qpos=state[1], qvel=state[2], act=state[3], qacc_warmstart=state[4])
+        w = self.warp_template.replace(time=d.time, qpos=d.qpos, qvel=d.qvel, act=d.act,
+                                       qacc_warmstart=d.qacc_warmstart, ctrl=d.ctrl)
+        w = mjx.step(self.warp_model, w)
+        return d.replace(time=w.time, qpos=w.qpos, qvel=w.qvel, act=w.act, qacc_warmstart=w.qacc_warmstart)
 
     def step(self, state: EnvState, action) -> tuple[EnvState, jax.Array, jax.Array]:
         """One agent step: `action_repeat` environment steps (stopping at the time limit), rewards summed.
