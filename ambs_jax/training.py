@@ -590,6 +590,17 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
             say(f"[eval] env step {env_step:,}: return {per.mean():.1f} ± {per.std():.1f} over {len(per)} seeds "
                 f"({' '.join(f'{x:.0f}' for x in per)}) ({time.time() - t:.1f} s)")
 
+    def write_timings():
+        for k in np.flatnonzero(alive):
+            write_timing(dirs[k], cfgs[k], ar, totals, time.time() - session_start, n_seeds=n)
+
+    def stop_now(why: str, mid_episode: bool):
+        """An early stop (a signal, --stop-after): checkpoint, timing.json for this session so far, say why."""
+        checkpoint(mid_episode=mid_episode)
+        write_timings()
+        say(why)
+        return dirs[0] if n == 1 else dirs
+
     def mean_last_eval():
         xs = [x for x, a in zip(last_eval, alive) if a and x is not None]
         return float(np.mean(xs)) if xs else None
@@ -659,10 +670,8 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                                        "need fixed-length episodes (every dm-control task has them)")
                 if stop.signal is not None and not done.all():  # at an episode's end: log the episode first
                     loop["wall_time"] = time.time() - wall0
-                    checkpoint(mid_episode=True)
-                    say(f"[run] checkpoint written at agent step {loop['agent_step']:,}; resume with "
-                        f"--resume {where}")
-                    return dirs[0] if n == 1 else dirs
+                    return stop_now(f"[run] checkpoint written at agent step {loop['agent_step']:,}; resume with "
+                                    f"--resume {where}", mid_episode=True)
                 if not done.all():
                     continue
                 # ------------------------------ episode end ------------------------------------------
@@ -721,14 +730,11 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                     totals["checkpoint_s"] += time.time() - tc
                     loop["next_checkpoint"] = (env_step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
                 if stop.signal is not None and loop["agent_step"] < total_agent_steps:
-                    checkpoint()
-                    say(f"[run] checkpoint written at agent step {loop['agent_step']:,}; resume with "
-                        f"--resume {where}")
-                    return dirs[0] if n == 1 else dirs
+                    return stop_now(f"[run] checkpoint written at agent step {loop['agent_step']:,}; resume with "
+                                    f"--resume {where}", mid_episode=False)
                 if stop_after is not None and env_step >= stop_after and loop["agent_step"] < total_agent_steps:
-                    checkpoint()
-                    say(f"[run] stopped after {env_step:,} env steps (--stop-after); resume with --resume {where}")
-                    return dirs[0] if n == 1 else dirs
+                    return stop_now(f"[run] stopped after {env_step:,} env steps (--stop-after); resume with "
+                                    f"--resume {where}", mid_episode=False)
                 t_start_episode = time.time()
                 obs = pool.reset()
                 buffer = replay.start_episode_n(buffer, obs[..., -3:])
@@ -738,8 +744,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                 run_eval()
             loop["wall_time"] = time.time() - wall0
             checkpoint(mid_episode=False)
-            for k in np.flatnonzero(alive):
-                write_timing(dirs[k], cfgs[k], ar, totals, time.time() - session_start, n_seeds=n)
+            write_timings()
     finally:
         if bar is not None:
             bar.close()
@@ -785,7 +790,8 @@ def load_conv_trunk(state, source) -> "learner.TrainState":
 
 
 def write_timing(run_dir, cfg, ar, totals, wall_s, n_seeds: int = 1):
-    """timing.json: where this session's wall time went, and the steady-state frame rate."""
+    """timing.json: where this session's wall time went, and the steady-state frame rate; written at the end of
+    the run and at an early stop (a signal, --stop-after), so a chunked run reports each chunk."""
     med = lambda xs: float(np.median(xs)) if xs else None  # noqa: E731
     spa = ar * cfg.worlds_per_seed  # env steps per agent step
     out = {

@@ -186,6 +186,8 @@ def test_sigterm_checkpoints_exits_cleanly_and_resumes(tmp_path, driver):
     assert stopped_at >= 20
     rows_at_stop = csv_env_steps(d / "train.csv")
     assert rows_at_stop and rows_at_stop[-1] <= 2 * stopped_at
+    timing = json.loads((d / "timing.json").read_text())  # a stopped session still says where its time went
+    assert timing["agent_steps"] == stopped_at and timing["wall_s"] > 0
 
     training.train(cfg, resume=d, progress=False, quiet=True)
     train = read_csv(d / "train.csv")
