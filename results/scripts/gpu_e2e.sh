@@ -2,7 +2,7 @@
 # End to end with N seeds in one process (issue 11): cheetah_run on the given backends (mjx; dmc = dm-control
 # worker processes), same card and call. 8,000 env steps each (one seed-phase episode, one with the catch-up
 # updates, then steady-state episodes, whose median frame rate timing.json reports). mjx needs the
-# warp-carrying set-up. usage: bash results/scripts/gpu_e2e.sh SEEDS LIMIT_S_PER_RUN "mjx dmc"
+# mjx set-up (two calls: scripts/pack_site.sh). usage: bash results/scripts/gpu_e2e.sh SEEDS LIMIT_S_PER_RUN "mjx dmc"
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name --format=csv,noheader; date -u

@@ -1,9 +1,8 @@
 #!/usr/bin/env bash
 # The mjx env alone on the GPU (issue 11): agent steps/s at 1k / 4k / 8k worlds for the six tasks (every task at
 # 4,096 first, so the time budget cuts world counts, not tasks), against one dm-control env per task.
-# Runs in the 4th of the four device calls that carry warp-lang (../shared/device/README.md, `bundle.sh --warp`:
-# calls 1-3 copy .wc1-.wc3 into /tmp/wc; call 4 carries [".wc4", ".whl", ".gl"], joins the wheel, runs the
-# preamble with /tmp/wc/warp_lang*.whl added, then this script). usage: bash results/scripts/gpu_mjx.sh [BUDGET_S]
+# Needs warp-lang and mujoco-mjx on the GPU machine: the two set-up calls of scripts/pack_site.sh (or the four
+# of ../shared/device/README.md, `bundle.sh --warp`). usage: bash results/scripts/gpu_mjx.sh [BUDGET_S]
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader; date -u

@@ -2,7 +2,7 @@
 # What bounds the mjx env on the GPU, at 4,096 worlds for walker_walk, cheetah_run and ball_in_cup_catch (in
 # that order, as far as the budget goes): the physics alone in MJX's JAX implementation and in MuJoCo Warp
 # (--physics warp), the preset render (3x3 rays, shadows) on Warp physics, and 1 ray per pixel on JAX physics.
-# Needs the warp-carrying set-up (see gpu_mjx.sh).
+# Needs the mjx set-up (two calls: scripts/pack_site.sh).
 # usage: bash results/scripts/gpu_mjx_bound.sh [BUDGET_S_PER_VARIANT]
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
