@@ -594,11 +594,11 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
         for k in np.flatnonzero(alive):
             write_timing(dirs[k], cfgs[k], ar, totals, time.time() - session_start, n_seeds=n)
 
-    def stop_now(why: str, mid_episode: bool):
-        """An early stop (a signal, --stop-after): checkpoint, timing.json for this session so far, say why."""
+    def stop_now(mid_episode: bool, why: str | None = None):
+        """An early stop: checkpoint, timing.json for this session so far, and say why (default: a signal)."""
         checkpoint(mid_episode=mid_episode)
         write_timings()
-        say(why)
+        say(why or f"[run] checkpoint written at agent step {loop['agent_step']:,}; resume with --resume {where}")
         return dirs[0] if n == 1 else dirs
 
     def mean_last_eval():
@@ -670,8 +670,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                                        "need fixed-length episodes (every dm-control task has them)")
                 if stop.signal is not None and not done.all():  # at an episode's end: log the episode first
                     loop["wall_time"] = time.time() - wall0
-                    return stop_now(f"[run] checkpoint written at agent step {loop['agent_step']:,}; resume with "
-                                    f"--resume {where}", mid_episode=True)
+                    return stop_now(mid_episode=True)
                 if not done.all():
                     continue
                 # ------------------------------ episode end ------------------------------------------
@@ -730,11 +729,10 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                     totals["checkpoint_s"] += time.time() - tc
                     loop["next_checkpoint"] = (env_step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
                 if stop.signal is not None and loop["agent_step"] < total_agent_steps:
-                    return stop_now(f"[run] checkpoint written at agent step {loop['agent_step']:,}; resume with "
-                                    f"--resume {where}", mid_episode=False)
+                    return stop_now(mid_episode=False)
                 if stop_after is not None and env_step >= stop_after and loop["agent_step"] < total_agent_steps:
-                    return stop_now(f"[run] stopped after {env_step:,} env steps (--stop-after); resume with "
-                                    f"--resume {where}", mid_episode=False)
+                    return stop_now(mid_episode=False, why=f"[run] stopped after {env_step:,} env steps "
+                                                            f"(--stop-after); resume with --resume {where}")
                 t_start_episode = time.time()
                 obs = pool.reset()
                 buffer = replay.start_episode_n(buffer, obs[..., -3:])

@@ -27,6 +27,6 @@ if p.exists():
           f"{s['env_ms_per_agent_step']} ms, learner {s['learner_wait_ms_per_agent_step']} ms per agent step; "
           f"wall {t['wall_s']:.0f} s; {t['agent_steps']} agent steps, {s['episodes']} steady episodes")
 else:
-    print(f"[e2e] {sys.argv[2]}: no timing.json (cut by the limit)")
+    print(f"[e2e] {sys.argv[2]}: no timing.json (cut by the limit before the training loop began)")
 PY
 done
