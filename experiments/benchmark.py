@@ -185,6 +185,41 @@ def xla_flops(compiled) -> float | None:
     return total if total > 0 else None
 
 
+def _jaxpr_model_flops(jaxpr) -> float:
+    """Nominal FLOPs (2 per multiply-add) of the convolutions and matmuls in a jaxpr, nested calls included."""
+    total = 0.0
+    for eqn in jaxpr.eqns:
+        name = eqn.primitive.name
+        if name == "conv_general_dilated":
+            out, rhs = eqn.outvars[0].aval.shape, eqn.invars[1].aval.shape
+            out_feat = rhs[eqn.params["dimension_numbers"].rhs_spec[0]]
+            # every output element sums over the kernel's input features x window (dilation zeros included)
+            total += 2.0 * math.prod(out) * math.prod(rhs) / out_feat
+        elif name == "dot_general":
+            (lc, _), _ = eqn.params["dimension_numbers"]
+            lhs = eqn.invars[0].aval.shape
+            total += 2.0 * math.prod(eqn.outvars[0].aval.shape) * math.prod(lhs[d] for d in lc)
+        reps = eqn.params.get("length", 1) if name == "scan" else 1
+        subs = []
+        for v in eqn.params.values():
+            for j in (v if isinstance(v, (list, tuple)) else [v]):
+                j = getattr(j, "jaxpr", j)  # ClosedJaxpr -> Jaxpr
+                if hasattr(j, "eqns"):
+                    subs.append(_jaxpr_model_flops(j))
+        if name == "cond":  # one branch runs
+            total += max(subs, default=0.0)
+        else:
+            total += reps * sum(subs)
+    return total
+
+
+def model_flops(fn, *args) -> float:
+    """FLOPs of fn(*args) counted from its jaxpr: convolutions and matmuls only (2 per multiply-add, gradients as
+    the transposed convolutions / matmuls autodiff writes). Unlike XLA's cost_analysis on the GPU, which leaves
+    out the convolutions it hands to cuDNN, this is the same number on every backend."""
+    return _jaxpr_model_flops(jax.make_jaxpr(fn)(*args).jaxpr)
+
+
 def xla_memory(compiled) -> dict | None:
     """Sizes XLA planned for the program (arguments, outputs, temporaries), bytes."""
     try:
@@ -240,6 +275,7 @@ def bench_update(state, batch_size: int, k: int, ns, key, flops_k1: float | None
     t2 = time.perf_counter()
     program_flops = xla_flops(compiled)
     flops = program_flops if k == 1 else flops_k1  # XLA does not reliably multiply a while loop's body by K
+    mflops = model_flops(learner._update, state, batch if k == 1 else jax.tree.map(lambda x: x[0], batch))
 
     calls, carry = _donating_calls(compiled, state, batch, *extra)
     metrics = calls(max(1, ns.warmup))  # at least one call: the first run allocates
@@ -260,6 +296,8 @@ def bench_update(state, batch_size: int, k: int, ns, key, flops_k1: float | None
         "flops_per_update": flops,
         "flops_fused_program_xla": program_flops if k > 1 else None,
         "tflops_per_s": (flops / sec_per_update / 1e12) if flops else None,
+        "model_flops_per_update": mflops,
+        "model_tflops_per_s": mflops / sec_per_update / 1e12,
         "peak_bytes_in_use": peak_bytes(),
         "xla_memory": xla_memory(compiled),
         "metrics_finite": finite,
@@ -539,16 +577,19 @@ def _fmt(v, spec):
 
 def table(result: dict) -> str:
     hdr = f"{'batch':>6} {'K':>3} {'compile_s':>10} {'ms/update':>10} {'updates/s':>10} {'GFLOP/upd':>10} " \
-          f"{'TFLOP/s':>8} {'peak_GiB':>9}"
+          f"{'TFLOP/s':>8} {'XLA_GFLOP':>10} {'peak_GiB':>9}"
     lines = [f"{result['device_kind']} ({result['platform']}), jax {result['versions']['jax']}, "
              f"{result['config']['agent']} {result['config']['loss_form']}, {result['config']['precision']}"
              f"{', tiny net' if result['config']['tiny_net'] else ''}", hdr, "-" * len(hdr)]
     for r in result["records"]:
         gf = r["flops_per_update"] / 1e9 if r["flops_per_update"] else None
+        mf, mt = r.get("model_flops_per_update"), r.get("model_tflops_per_s")  # absent in older records
         pk = r["peak_bytes_in_use"] / 2**30 if r["peak_bytes_in_use"] is not None else None
         lines.append(f"{r['batch_size']:>6} {r['fused_k']:>3} {r['compile_s']:>10.2f} {r['ms_per_update']:>10.3f} "
-                     f"{r['updates_per_s']:>10.1f} {_fmt(gf, '>10.2f')} {_fmt(r['tflops_per_s'], '>8.2f')} "
-                     f"{_fmt(pk, '>9.2f')}")
+                     f"{r['updates_per_s']:>10.1f} {_fmt(mf / 1e9 if mf else None, '>10.2f')} {_fmt(mt, '>8.2f')} "
+                     f"{_fmt(gf, '>10.2f')} {_fmt(pk, '>9.2f')}")
+    lines.append("GFLOP/upd, TFLOP/s: convolutions + matmuls counted from the jaxpr; XLA_GFLOP: XLA's cost_analysis "
+                 "(on the GPU without the cuDNN convolutions)")
     for r in result.get("stages") or []:
         gf = f", XLA {r['flops_xla'] / 1e9:.1f} GFLOP" if r["flops_xla"] else ""
         lines.append(f"stage {r['stage']:<38} B={r['batch_size']}: {r['ms']:8.3f} ms{gf}")
@@ -706,7 +747,11 @@ def main(argv: list[str] | None = None) -> int:
             "seed": ns.seed,
             "timing": "median over windows of (wall time of back-to-back calls, blocked at the window's end) / "
                       "updates; fused-K windows make ceil(iters / K) calls",
-            "flops": "XLA cost_analysis of the K=1 program; fused records reuse it per update",
+            "flops": "XLA cost_analysis of the K=1 program; fused records reuse it per update. On the GPU it leaves "
+                     "out the convolutions (cuDNN custom calls), so tflops_per_s there is not the achieved rate",
+            "model_flops": "convolutions and matmuls of one update counted from its jaxpr (2 per multiply-add; the "
+                           "backward convolutions as autodiff writes them, their padding / dilation zeros included): "
+                           "the same on every backend; model_tflops_per_s = that / measured time",
             "peak_bytes_in_use": "device-wide peak so far in this process (never reset): cumulative over records",
             "learner": dataclasses.asdict(cfg),
         },

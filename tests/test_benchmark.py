@@ -2,6 +2,9 @@
 import json
 import math
 
+import jax
+import jax.numpy as jnp
+
 from experiments import benchmark
 
 
@@ -29,6 +32,9 @@ def test_benchmark_quick(tmp_path):
             assert _pos(rec[f]), (f, rec[f])
         assert math.isclose(rec["ms_per_update"] * rec["updates_per_s"], 1e3, rel_tol=1e-6)
         assert rec["metrics_finite"]
+        # the jaxpr count of convolutions + matmuls agrees with XLA's CPU count (which also has the elementwise ops)
+        assert _pos(rec["model_flops_per_update"]) and _pos(rec["model_tflops_per_s"])
+        assert math.isclose(rec["model_flops_per_update"], r["records"][0]["flops_per_update"], rel_tol=0.05)
         assert rec["peak_bytes_in_use"] is None or rec["peak_bytes_in_use"] > 0
     for f in ("add_ms", "add_ms_device_inputs", "sample_ms"):
         assert _pos(r["replay"][f]), (f, r["replay"][f])
@@ -60,3 +66,25 @@ def test_bench_env_budget_json_and_replot(tmp_path):
     png = tmp_path / "env.png"
     assert bench_env.main(["--replot", str(out), "--png", str(png)]) == 0
     assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 5000
+
+
+def test_model_flops_counts_convs_and_matmuls():
+    """model_flops against hand counts: 2 FLOPs per multiply-add, inside jit / vmap / scan, and a gradient as the
+    convolutions autodiff writes (stride 1, VALID: the input gradient's full-padded convolution is counted)."""
+    x, w = jnp.ones((2, 8, 8, 3)), jnp.ones((3, 3, 3, 4))
+
+    def conv(x, w, s=1):
+        return jax.lax.conv_general_dilated(x, w, (s, s), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")).sum()
+
+    fwd = 2 * (2 * 6 * 6 * 4) * (3 * 3 * 3)
+    assert benchmark.model_flops(jax.jit(conv), x, w) == fwd
+    wgrad = fwd  # weight gradient: same multiply-adds as the forward
+    xgrad = 2 * (2 * 8 * 8 * 3) * (3 * 3 * 4)  # input gradient: a full-padded conv back onto 8 x 8 x 3
+    assert benchmark.model_flops(jax.grad(conv, argnums=(0, 1)), x, w) == fwd + wgrad + xgrad
+    assert benchmark.model_flops(jax.vmap(conv), jnp.ones((3, 2, 8, 8, 3)), jnp.ones((3, 3, 3, 3, 4))) == 3 * fwd
+    assert benchmark.model_flops(lambda x, w: conv(x, w, 2), jnp.ones((2, 9, 9, 3)), w) == 2 * (2 * 4 * 4 * 4) * 27
+    a, b = jnp.ones((5, 7)), jnp.ones((7, 3))
+    assert benchmark.model_flops(lambda a, b: a @ b, a, b) == 2 * 5 * 7 * 3
+    scanned = lambda xs, b: jax.lax.scan(lambda c, x: (c, x @ b), 0.0, xs)[1]  # noqa: E731
+    assert benchmark.model_flops(scanned, jnp.ones((4, 5, 7)), b) == 4 * 2 * 5 * 7 * 3
+    assert benchmark.model_flops(lambda a: jnp.tanh(a).sum(), a) == 0  # elementwise ops are not counted
