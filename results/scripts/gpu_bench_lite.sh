@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# The shortest complete benchmark call (~150 s; for a budget too small for gpu_bench_full.sh): the float32 update at
+# batch 128 / 256 / 512 (K = 1) and the replay, on one card. usage: bash results/scripts/gpu_bench_lite.sh
+set -u
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader; date -u
+timeout 200 python -m experiments.benchmark --batch-sizes 128,256,512 --windows 6 \
+  --out "$OUT/benchmark_float32.json" --plot "$OUT/benchmark_float32.png" 2>&1 | grep -v -i warning | tail -14
