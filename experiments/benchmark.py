@@ -8,7 +8,9 @@ Shapes are cheetah_run's: uint8 observations 84 x 84 x 9 (3 stacked RGB frames),
 measurement compiles the update ahead of time (`jax.jit(learner._update, donate_argnums=0).lower(...).compile()`,
 or `learner._update_many` for K > 1 fused updates per call), warms up, then times `--windows` windows of
 back-to-back calls (each window ends with `jax.block_until_ready` on the new state and metrics) and reports the
-MEDIAN window. FLOPs are XLA's own count (`compiled.cost_analysis()["flops"]`) of one K = 1 update.
+MEDIAN window. FLOPs: XLA's own count (`compiled.cost_analysis()["flops"]`) of one K = 1 update, which on the GPU
+leaves out the convolutions cuDNN runs, and the convolutions + matmuls counted from the update's jaxpr (the same on
+every backend; the table's GFLOP/upd and TFLOP/s).
 
 Writes a JSON record (default results/benchmark_<device_kind>.json), a bar plot (same stem, .png) and a table.
 Reference (SPEC): the released PyTorch code does 18.5 updates/s (54 ms/update) at batch 128 on an H200; the
