@@ -105,12 +105,39 @@ def build_parser() -> argparse.ArgumentParser:
     a("--stop-after", type=int, metavar="ENV_STEPS",
       help="checkpoint and exit after this many env steps in total (split a long run into jobs; --resume it)")
     a("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    a("--compile-cache", metavar="DIR | off",
+      help="keep XLA's compiled programs in DIR, so a later run of the same shapes (a resume, another seed, the "
+           "next chunk of a long run) skips compiling: 20-120 s on a GPU (default: $JAX_COMPILATION_CACHE_DIR, "
+           f"else {DEFAULT_COMPILE_CACHE}; 'off': compile every time)")
     return p
+
+
+DEFAULT_COMPILE_CACHE = "~/.cache/ambs_jax/xla"
+
+
+def set_compile_cache(choice: str | None) -> str | None:
+    """Point JAX's persistent compilation cache at `choice` (see --compile-cache); returns the directory or None."""
+    import jax
+
+    if choice is None:
+        choice = os.environ.get("JAX_COMPILATION_CACHE_DIR") or DEFAULT_COMPILE_CACHE
+    if choice == "off":
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
+    path = os.path.abspath(os.path.expanduser(choice))
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--compile-cache {choice}: cannot create {path} ({e.strerror}); give a writable "
+                         f"directory or 'off'") from None
+    jax.config.update("jax_compilation_cache_dir", path)
+    return path
 
 
 LEARNER_FLAGS = {"loss_form", "freeze_conv", "conv_dtype"}
 PRESET_FLAGS = {"agent", "ablation"}
-SESSION_FLAGS = {"resume", "progress", "stop_after", "seeds", "env_workers", "shard_seeds", "seed_update"}
+SESSION_FLAGS = {"resume", "progress", "stop_after", "seeds", "env_workers", "shard_seeds", "seed_update",
+                 "compile_cache"}
 
 
 def parse_seeds(text: str) -> int | list[int]:
@@ -162,6 +189,7 @@ def main(argv=None) -> int:
         if cfg.learner.conv_dtype != "float32":
             print(f"[run] note: --conv-dtype {cfg.learner.conv_dtype}: checked against float32 on cartpole_swingup only "
                   f"(results/README.md); the published comparisons use float32", file=sys.stderr, flush=True)
+        set_compile_cache(ns.get("compile_cache"))
         tri = {"auto": None, "on": True, "off": False}
         training.train(cfg, resume=resume, progress=ns.get("progress", True), stop_after=ns.get("stop_after"),
                        seeds=seeds, env_workers=tri[ns.get("env_workers", "auto")],

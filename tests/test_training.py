@@ -159,12 +159,32 @@ def test_cli_errors(tmp_path, capsys):
         run.main(["--loss-form", "nope"])
 
 
+def test_compile_cache_flag(tmp_path, monkeypatch, capsys):
+    """--compile-cache DIR points JAX's persistent cache there (default: $JAX_COMPILATION_CACHE_DIR); 'off' turns it
+    off; a path that cannot be a directory is a clear error naming the fix."""
+    old_dir, old_on = jax.config.jax_compilation_cache_dir, jax.config.jax_enable_compilation_cache
+    try:
+        assert run.set_compile_cache(str(tmp_path / "c")) == str(tmp_path / "c")
+        assert (tmp_path / "c").is_dir() and jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "env"))
+        assert run.set_compile_cache(None) == str(tmp_path / "env")
+        assert run.set_compile_cache("off") is None and not jax.config.jax_enable_compilation_cache
+        (tmp_path / "file").write_text("x")
+        with pytest.raises(ValueError, match="'off'"):
+            run.set_compile_cache(str(tmp_path / "file" / "sub"))
+        assert run.main(["--task", "synthetic", "--compile-cache", str(tmp_path / "file" / "sub")]) == 2
+        assert "--compile-cache" in capsys.readouterr().err
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old_dir)
+        jax.config.update("jax_enable_compilation_cache", old_on)
+
+
 def test_cli_help_documents_flags(capsys):
     with pytest.raises(SystemExit):
         run.main(["--help"])
     out = capsys.readouterr().out
     for flag in ("--task", "--seed", "--env-steps", "--loss-form", "--conv-dtype", "--batch-size", "--capacity",
-                 "--log-dir", "--eval-every", "--resume"):
+                 "--log-dir", "--eval-every", "--resume", "--compile-cache"):
         assert flag in out
 
 
