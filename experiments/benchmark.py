@@ -402,6 +402,7 @@ def bench_seeds(cfg, n: int, batch_size: int, ns, key, strategy: str = "vmap") -
     fns = {"vmap": jax.vmap(learner._update), "unroll": _unrolled,
            "map": lambda s, b: jax.lax.map(lambda sb: learner._update(*sb), (s, b))}
     fn = jax.jit(fns[strategy], donate_argnums=0)
+    mflops = model_flops(fns[strategy], state, batch)  # all n seeds' updates (lax.map's scan counted n times)
     t0 = time.perf_counter()
     compiled = fn.lower(state, batch).compile()
     compile_s = time.perf_counter() - t0
@@ -411,6 +412,7 @@ def bench_seeds(cfg, n: int, batch_size: int, ns, key, strategy: str = "vmap") -
     per_call = med / ns.iters
     return {"n_seeds": n, "strategy": strategy, "batch_size": batch_size, "compile_s": compile_s, "ms_per_call": 1e3 * per_call,
             "seed_updates_per_s": n / per_call, "ms_per_seed_update": 1e3 * per_call / n,
+            "model_flops_per_call": mflops, "model_tflops_per_s": mflops / per_call / 1e12,
             "metrics_finite": _finite(metrics)}
 
 
@@ -597,7 +599,8 @@ def table(result: dict) -> str:
         lines.append(f"stage {r['stage']:<38} B={r['batch_size']}: {r['ms']:8.3f} ms{gf}")
     for r in result.get("seed_records") or []:
         lines.append(f"{r['n_seeds']:>2} seeds {r['strategy']}, B={r['batch_size']}: {r['ms_per_call']:.3f} ms/call, "
-                     f"{r['seed_updates_per_s']:.0f} seed-updates/s ({r['ms_per_seed_update']:.3f} ms per seed)")
+                     f"{r['seed_updates_per_s']:.0f} seed-updates/s ({r['ms_per_seed_update']:.3f} ms per seed, "
+                     f"{r['model_tflops_per_s']:.2f} TFLOP/s)")
     for r in result.get("render_load") or []:
         lines.append(f"update B={r['batch_size']} beside {r['n_render_procs']} rendering processes: "
                      f"{r['ms_per_update_loaded']:.3f} ms (alone {r['ms_per_update_alone']:.3f} ms)")
