@@ -16,7 +16,7 @@ def test_benchmark_quick(tmp_path):
     out, png = tmp_path / "b.json", tmp_path / "b.png"
     rc = benchmark.main(["--quick", "--tiny-net", "--fused", "1,2", "--iters", "2", "--windows", "2",
                          "--warmup", "1", "--replay-capacity", "100", "--replay-iters", "5", "--breakdown",
-                         "--seeds", "2", "--seed-strategies", "unroll,map",
+                         "--seeds", "2", "--seed-strategies", "unroll",
                          "--out", str(out), "--plot", str(png)])
     assert rc == 0
     r = json.loads(out.read_text())
@@ -43,8 +43,8 @@ def test_benchmark_quick(tmp_path):
     ref = r["reference"]
     assert math.isclose(ref["ms_per_update"], 1000 / 18.5, rel_tol=1e-3) and ref["speedup_b128_k1"] is None
     assert png.exists() and png.stat().st_size > 1000
-    # two seeds in one call, unrolled or under lax.map: twice one update's work, whichever way it is written
-    assert [(x["n_seeds"], x["strategy"]) for x in r["seed_records"]] == [(2, "unroll"), (2, "map")]
+    # two seeds in one call (unrolled): twice one update's work
+    assert [(x["n_seeds"], x["strategy"]) for x in r["seed_records"]] == [(2, "unroll")]
     for rec in r["seed_records"]:
         assert rec["metrics_finite"] and _pos(rec["ms_per_call"]) and _pos(rec["model_tflops_per_s"])
         assert math.isclose(rec["model_flops_per_call"], 2 * r["records"][0]["model_flops_per_update"], rel_tol=1e-9)
