@@ -159,24 +159,30 @@ def test_cli_errors(tmp_path, capsys):
         run.main(["--loss-form", "nope"])
 
 
-def test_compile_cache_flag(tmp_path, monkeypatch, capsys):
+def test_compile_cache_flag(tmp_path, capsys):
     """--compile-cache DIR points JAX's persistent cache there (default: $JAX_COMPILATION_CACHE_DIR); 'off' turns it
-    off; a path that cannot be a directory is a clear error naming the fix."""
-    old_dir, old_on = jax.config.jax_compilation_cache_dir, jax.config.jax_enable_compilation_cache
-    try:
-        assert run.set_compile_cache(str(tmp_path / "c")) == str(tmp_path / "c")
-        assert (tmp_path / "c").is_dir() and jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
-        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "env"))
-        assert run.set_compile_cache(None) == str(tmp_path / "env")
-        assert run.set_compile_cache("off") is None and not jax.config.jax_enable_compilation_cache
-        (tmp_path / "file").write_text("x")
-        with pytest.raises(ValueError, match="'off'"):
-            run.set_compile_cache(str(tmp_path / "file" / "sub"))
-        assert run.main(["--task", "synthetic", "--compile-cache", str(tmp_path / "file" / "sub")]) == 2
-        assert "--compile-cache" in capsys.readouterr().err
-    finally:
-        jax.config.update("jax_compilation_cache_dir", old_dir)
-        jax.config.update("jax_enable_compilation_cache", old_on)
+    off; a path that cannot be a directory is a clear error naming the fix. The config changes run in a child
+    process, so this worker's own cache stays as conftest set it."""
+    import subprocess
+    import sys
+
+    code = f"""
+import os, jax
+from experiments import run
+assert run.set_compile_cache({str(tmp_path / "c")!r}) == {str(tmp_path / "c")!r}
+assert os.path.isdir({str(tmp_path / "c")!r}) and jax.config.jax_compilation_cache_dir == {str(tmp_path / "c")!r}
+os.environ["JAX_COMPILATION_CACHE_DIR"] = {str(tmp_path / "env")!r}
+assert run.set_compile_cache(None) == {str(tmp_path / "env")!r}
+assert run.set_compile_cache("off") is None and not jax.config.jax_enable_compilation_cache
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-2000:]
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match="'off'"):
+        run.set_compile_cache(str(tmp_path / "file" / "sub"))  # fails before touching jax's config
+    assert run.main(["--task", "synthetic", "--compile-cache", str(tmp_path / "file" / "sub")]) == 2
+    assert "--compile-cache" in capsys.readouterr().err
 
 
 def test_cli_help_documents_flags(capsys):
