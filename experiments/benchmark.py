@@ -271,13 +271,14 @@ def bench_update(state, batch_size: int, k: int, ns, key, flops_k1: float | None
     jax.block_until_ready(batch)
 
     t0 = time.perf_counter()
-    lowered = fn.lower(state, batch, *extra)
+    traced = fn.trace(state, batch, *extra)  # one trace: lowered below, and its jaxpr counted
+    lowered = traced.lower()
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
     program_flops = xla_flops(compiled)
     flops = program_flops if k == 1 else flops_k1  # XLA does not reliably multiply a while loop's body by K
-    mflops = model_flops(learner._update, state, batch if k == 1 else jax.tree.map(lambda x: x[0], batch))
+    mflops = _jaxpr_model_flops(traced.jaxpr.jaxpr) / k  # the jaxpr's scan does count its body K times
 
     calls, carry = _donating_calls(compiled, state, batch, *extra)
     metrics = calls(max(1, ns.warmup))  # at least one call: the first run allocates
@@ -402,9 +403,10 @@ def bench_seeds(cfg, n: int, batch_size: int, ns, key, strategy: str = "vmap") -
     fns = {"vmap": jax.vmap(learner._update), "unroll": _unrolled,
            "map": lambda s, b: jax.lax.map(lambda sb: learner._update(*sb), (s, b))}
     fn = jax.jit(fns[strategy], donate_argnums=0)
-    mflops = model_flops(fns[strategy], state, batch)  # all n seeds' updates (lax.map's scan counted n times)
     t0 = time.perf_counter()
-    compiled = fn.lower(state, batch).compile()
+    traced = fn.trace(state, batch)
+    mflops = _jaxpr_model_flops(traced.jaxpr.jaxpr)  # all n seeds' updates (lax.map's scan counted n times)
+    compiled = traced.lower().compile()
     compile_s = time.perf_counter() - t0
     calls, _ = _donating_calls(compiled, state, batch)
     metrics = calls(max(1, ns.warmup))
