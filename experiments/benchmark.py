@@ -117,6 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     a("--out", default=None, help="JSON path (default results/benchmark_<device_kind>.json, device kind "
                                   "lowercased, spaces -> '_'; '_quick' is appended with --quick)")
     a("--plot", default=None, help="PNG path of the bar plot (default: --out with .png); 'none' skips it")
+    a("--replot", metavar="JSON", default=None,
+      help="only draw the bar plot (to --plot) of a results file, e.g. one a time limit cut short; no JAX work")
     a("--quick", action="store_true", help="CPU smoke check: batch size 8, few iterations, tiny replay")
     a("--tiny-net", action="store_true", help=argparse.SUPPRESS)  # tests only: small widths
     return p
@@ -681,55 +683,13 @@ def _versions() -> dict:
 # ----------------------------------------------------------------------------------------------------------
 # main
 # ----------------------------------------------------------------------------------------------------------
-def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else list(argv)
-    ns = resolve(build_parser().parse_args(args))
-    dev = jax.devices()[0]
-    kw = dict(loss_form=ns.loss_form, conv_dtype=ns.precision, **(TINY_NET if ns.tiny_net else {}))
-    cfg = (_config.agent_config(ns.agent, **kw) if hasattr(_config, "agent_config")
-           else LearnerConfig(**kw).validate())
-    k_state = jax.random.key(ns.seed)
-    # synthetic data from XLA's RngBitGenerator: compiles in < 1 s on CPU (threefry takes ~4 s per shape)
-    k_data, k_replay = jax.random.split(jax.random.key(ns.seed, impl="rbg"))
-
-    records = []
-    for bs in ns.batch_sizes:
-        state = learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state)
-        flops1 = None
-        for k in ns.fused:
-            rec, state, f = bench_update(state, bs, k, ns, jax.random.fold_in(k_data, 1000 * bs + k), flops1)
-            flops1 = f if k == 1 else flops1
-            records.append(rec)
-            print(f"[benchmark] B={bs} K={k}: {rec['ms_per_update']:.3f} ms/update (compile {rec['compile_s']:.1f} s)",
-                  flush=True)
-        del state
-
-    stages = []
-    if ns.breakdown:
-        state = learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state)
-        stages = bench_breakdown(state, ns.batch_sizes[0], ns, jax.random.fold_in(k_data, 999))
-        del state
-
-    render_records = []
-    if ns.render_load:
-        render_records = bench_render_load(learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state), ns.batch_sizes[0],
-                                           ns.render_load, ns, jax.random.fold_in(k_data, 555))
-
-    seed_records = []
-    for strategy in ns.seed_strategies if ns.seeds else []:
-        for n in ns.seeds:
-            rec = bench_seeds(cfg, n, ns.batch_sizes[0], ns, jax.random.fold_in(k_state, 77), strategy)
-            seed_records.append(rec)
-            print(f"[benchmark] {n} seeds ({strategy}), B={rec['batch_size']}: {rec['ms_per_call']:.3f} ms per call "
-                  f"= {rec['seed_updates_per_s']:.0f} seed-updates/s", flush=True)
-
-    rep = bench_replay(ns, k_replay) if ns.replay_capacity > 0 else None
-
+def _result(ns, args, dev, cfg, records, seed_records, stages, render_records, rep, complete: bool) -> dict:
+    """The JSON record of a benchmark run; `complete` is False while (or if) it was cut short."""
     b128 = next((r for r in records if r["batch_size"] == 128 and r["fused_k"] == 1), None)
     reference = dict(REFERENCE)
     reference["speedup_b128_k1"] = REFERENCE["ms_per_update"] / b128["ms_per_update"] if b128 else None
     reference["meets_target_b128_k1"] = (b128["ms_per_update"] <= TARGET_MS_B128) if b128 else None
-    result = {
+    return {
         "device_kind": dev.device_kind,
         "platform": dev.platform,
         "device_count": jax.device_count(),
@@ -762,6 +722,7 @@ def main(argv: list[str] | None = None) -> int:
             "peak_bytes_in_use": "device-wide peak so far in this process (never reset): cumulative over records",
             "learner": dataclasses.asdict(cfg),
         },
+        "complete": complete,
         "records": records,
         "seed_records": seed_records,
         "stages": stages,
@@ -769,9 +730,72 @@ def main(argv: list[str] | None = None) -> int:
         "replay": rep,
         "reference": reference,
     }
-    os.makedirs(os.path.dirname(os.path.abspath(ns.out)), exist_ok=True)
-    with open(ns.out, "w") as f:
-        json.dump(result, f, indent=2)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else list(argv)
+    parsed = build_parser().parse_args(args)
+    if parsed.replot:
+        if not parsed.plot or parsed.plot == "none":
+            build_parser().error("--replot needs --plot PNG")
+        plot(json.loads(open(parsed.replot).read()), parsed.plot)
+        print(f"[benchmark] wrote {parsed.plot}")
+        return 0
+    ns = resolve(parsed)
+    dev = jax.devices()[0]
+    kw = dict(loss_form=ns.loss_form, conv_dtype=ns.precision, **(TINY_NET if ns.tiny_net else {}))
+    cfg = (_config.agent_config(ns.agent, **kw) if hasattr(_config, "agent_config")
+           else LearnerConfig(**kw).validate())
+    k_state = jax.random.key(ns.seed)
+    # synthetic data from XLA's RngBitGenerator: compiles in < 1 s on CPU (threefry takes ~4 s per shape)
+    k_data, k_replay = jax.random.split(jax.random.key(ns.seed, impl="rbg"))
+
+    records, seed_records, stages, render_records, rep = [], [], [], [], None
+
+    def save(complete: bool):
+        """Write the JSON after every record, so a run cut short (a device call's time limit) keeps what it timed."""
+        result = _result(ns, args, dev, cfg, records, seed_records, stages, render_records, rep, complete)
+        os.makedirs(os.path.dirname(os.path.abspath(ns.out)), exist_ok=True)
+        tmp = ns.out + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(result, f, indent=2)
+        os.replace(tmp, ns.out)
+        return result
+
+    for bs in ns.batch_sizes:
+        state = learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state)
+        flops1 = None
+        for k in ns.fused:
+            rec, state, f = bench_update(state, bs, k, ns, jax.random.fold_in(k_data, 1000 * bs + k), flops1)
+            flops1 = f if k == 1 else flops1
+            records.append(rec)
+            print(f"[benchmark] B={bs} K={k}: {rec['ms_per_update']:.3f} ms/update (compile {rec['compile_s']:.1f} s)",
+                  flush=True)
+            save(False)
+        del state
+
+    if ns.breakdown:
+        state = learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state)
+        stages = bench_breakdown(state, ns.batch_sizes[0], ns, jax.random.fold_in(k_data, 999))
+        del state
+        save(False)
+
+    if ns.render_load:
+        render_records = bench_render_load(learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state), ns.batch_sizes[0],
+                                           ns.render_load, ns, jax.random.fold_in(k_data, 555))
+        save(False)
+
+    for strategy in ns.seed_strategies if ns.seeds else []:
+        for n in ns.seeds:
+            rec = bench_seeds(cfg, n, ns.batch_sizes[0], ns, jax.random.fold_in(k_state, 77), strategy)
+            seed_records.append(rec)
+            print(f"[benchmark] {n} seeds ({strategy}), B={rec['batch_size']}: {rec['ms_per_call']:.3f} ms per call "
+                  f"= {rec['seed_updates_per_s']:.0f} seed-updates/s", flush=True)
+            save(False)
+
+    rep = bench_replay(ns, k_replay) if ns.replay_capacity > 0 else None
+
+    result = save(True)
     if ns.plot:
         plot(result, ns.plot)
     print(table(result))

@@ -25,7 +25,7 @@ def test_benchmark_quick(tmp_path):
         assert key in r, key
     for v in ("jax", "flax", "optax"):
         assert r["versions"][v]
-    assert r["command"].startswith("python -m experiments.benchmark --quick")
+    assert r["command"].startswith("python -m experiments.benchmark --quick") and r["complete"] is True
     assert r["config"]["agent"] == "ambs" and r["config"]["precision"] == "float32"
     assert [(x["batch_size"], x["fused_k"]) for x in r["records"]] == [(8, 1), (8, 2)]
     for rec in r["records"]:
@@ -51,6 +51,12 @@ def test_benchmark_quick(tmp_path):
     stages = {x["stage"]: x for x in r["stages"]}
     assert {"critic target", "critic loss + grad", "representation + model loss + grad"} <= set(stages)
     assert all(_pos(x["ms"]) for x in r["stages"])
+    # a run cut short keeps its JSON (written after every record); --replot draws it
+    r["complete"], r["replay"], r["seed_records"], r["records"] = False, None, [], r["records"][:1]
+    part, png2 = tmp_path / "part.json", tmp_path / "part.png"
+    part.write_text(json.dumps(r))
+    assert benchmark.main(["--replot", str(part), "--plot", str(png2)]) == 0
+    assert png2.read_bytes()[:4] == b"\x89PNG" and png2.stat().st_size > 1000
 
 
 def test_bench_env_budget_json_and_replot(tmp_path):
