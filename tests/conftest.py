@@ -38,3 +38,15 @@ def synthetic_batch(batch_size=8, obs_shape=(84, 84, 9), action_dim=6, seed=0) -
 @pytest.fixture
 def tiny_cfg():
     return tiny_config()
+
+
+def pytest_sessionfinish(session):
+    """Free JAX's compiled programs and collect garbage before pytest-xdist tells the controller this worker is
+    done. Else pytest's own end-of-session collections (its unraisable-exception check) run after that message, and
+    execnet interrupts a worker still busy 5 s after it (SIGINT), which lands in hypothesis's gc callback as a
+    PytestUnraisableExceptionWarning: harmless, but it read like a failure."""
+    import gc
+
+    jax.clear_caches()
+    for _ in range(3):  # measured: 6.7 and 8.5 s in the two workers of a full run
+        gc.collect()
