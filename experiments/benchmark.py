@@ -734,11 +734,13 @@ def _result(ns, args, dev, cfg, records, seed_records, stages, render_records, r
 
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else list(argv)
-    parsed = build_parser().parse_args(args)
+    parser = build_parser()
+    parsed = parser.parse_args(args)
     if parsed.replot:
         if not parsed.plot or parsed.plot == "none":
-            build_parser().error("--replot needs --plot PNG")
-        plot(json.loads(open(parsed.replot).read()), parsed.plot)
+            parser.error("--replot needs --plot PNG")
+        with open(parsed.replot) as f:
+            plot(json.load(f), parsed.plot)
         print(f"[benchmark] wrote {parsed.plot}")
         return 0
     ns = resolve(parsed)
