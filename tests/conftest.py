@@ -6,7 +6,12 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # One persistent XLA compilation cache for the whole test session, its xdist workers and the subprocesses the
 # tests start (they inherit the environment): most tests compile the same tiny-config programs, and a cache hit
 # turns ~8 s of compiling into ~1.5 s. Only compile time changes; the key covers the program and the versions.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "ambs_jax_test_xla_cache"))
+# One directory per xdist worker: JAX writes an entry in place (not via a rename), so a worker could read the half
+# written entry of the other ("incomplete or truncated stream" warning, then a recompile).
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR",
+    os.path.join(tempfile.gettempdir(), "ambs_jax_test_xla_cache", os.environ.get("PYTEST_XDIST_WORKER", "main")),
+)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
