@@ -3,15 +3,15 @@ import tempfile
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# One persistent XLA compilation cache for the whole test session, its xdist workers and the subprocesses the
-# tests start (they inherit the environment): most tests compile the same tiny-config programs, and a cache hit
-# turns ~8 s of compiling into ~1.5 s. Only compile time changes; the key covers the program and the versions.
-# One directory per xdist worker: JAX writes an entry in place (not via a rename), so a worker could read the half
-# written entry of the other ("incomplete or truncated stream" warning, then a recompile).
-os.environ.setdefault(
-    "JAX_COMPILATION_CACHE_DIR",
-    os.path.join(tempfile.gettempdir(), "ambs_jax_test_xla_cache", os.environ.get("PYTEST_XDIST_WORKER", "main")),
-)
+# A persistent XLA compilation cache per xdist worker, shared with the subprocesses its tests start (they inherit
+# the environment) and with later runs: most tests compile the same tiny-config programs, and a cache hit turns
+# ~8 s of compiling into ~1.5 s. Only compile time changes; the key covers the program and the versions. Not one
+# directory for both workers: JAX writes an entry in place (not via a rename), so a worker could read the other's
+# half-written entry ("incomplete or truncated stream" warning, then a recompile).
+_cache_root = os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "ambs_jax_test_xla_cache"))
+if os.environ.get("PYTEST_XDIST_WORKER"):  # a worker inherits the controller's variable (set above): extend it
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.path.join(_cache_root, os.environ["PYTEST_XDIST_WORKER"])
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
