@@ -206,7 +206,9 @@ def _freeze_trunk(grads):
 
 
 def _soft(target, online, tau):
-    return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+    """(1 - tau) target + tau online, written t + tau (o - t): exactly t where o == t (a frozen trunk's target
+    stays bit-identical under any compiler; the two-product form is exact there only by luck of rounding)."""
+    return jax.tree_util.tree_map(lambda t, o: t + tau * (o - t), target, online)
 
 
 def make_views(cfg: LearnerConfig, key, batch: Batch):
