@@ -13,7 +13,7 @@ one = steady(RAW / "cheetah_run_train_full.csv", seed_phase=True)
 five = steady(RAW / "cheetah_5seeds_seed0_train.csv", seed_phase=True)
 walker = read_csv(RAW / "walker_walk_train.csv")
 seeds5 = json.loads((RAW / "benchmark_seeds5.json").read_text())["seed_records"][0]
-bench = json.loads((RAW.parents[1] / "benchmark_nvidia_h100_80gb_hbm3.json").read_text())
+bench = json.loads((RAW / "benchmark.json").read_text())
 b128 = next(r for r in bench["records"] if r["batch_size"] == 128 and r["fused_k"] == 1)
 out = {
     "card": "NVIDIA H100 80GB HBM3 (16 host cores)", "date": "2026-12-13", "jax": "0.11.2",
