@@ -83,7 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
                                           f"--quick: {QUICK['batch_sizes']})")
     a("--fused", default="1", help="comma-separated K: updates fused per jitted call by lax.scan over K distinct "
                                    "batches (learner._update_many); K = 1 (plain jitted update) is always "
-                                   "measured. Default 1, e.g. --fused 1,8")
+                                   "measured. Default 1, e.g. --fused 1,8. On an H100, K = 4 cost 0.90x a plain update "
+                                   "per update (results/raw/h100_20261213/benchmark.json); on the CPU backend a "
+                                   "fused update is several times slower than a plain one (2 cores: 6x at K = 2), "
+                                   "which is why the training loop makes K plain calls")
     a("--iters", type=int, default=None, help=f"updates per timing window (default {FULL['iters']}; --quick "
                                               f"{QUICK['iters']}); a fused-K window makes ceil(iters / K) calls")
     a("--windows", type=int, default=None, help=f"timing windows; the median is reported (default "
