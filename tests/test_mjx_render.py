@@ -13,7 +13,8 @@ from ambs_jax.envs.dmc import split_task_name
 from ambs_jax.envs.mjx_render import MJXRenderer, RenderConfig, filtered_textures, light_poses, render_config
 
 # mean |difference| per pixel against dm-control's 84 x 84 camera-0 frame of the same state, in [0, 1]. The
-# issue's bound is 12/255 = 0.047; measured (warp-lang 1.18, CPU): cheetah 0.008, cartpole 0.007, walker 0.015,
+# issue's bound is 12/255 = 0.047; measured (CPU; the same to 4 digits with mujoco-mjx 3.17 + warp-lang 1.18 and
+# mujoco-mjx 4.1 + warp-lang 1.19): cheetah 0.008, cartpole 0.007, walker 0.015,
 # reacher 0.037 (seen from above: its floor's reflection and OpenGL's darker reflective floor), finger 0.007,
 # ball_in_cup 0.006 (its string is not drawn)
 IMAGE_BOUND = {"cheetah_run": 0.015, "cartpole_swingup": 0.015, "walker_walk": 0.025, "reacher_easy": 12 / 255,

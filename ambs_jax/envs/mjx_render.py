@@ -126,6 +126,14 @@ def light_poses(mj_model, d):
     return jnp.stack(pos).astype(jnp.float32), jnp.stack(dirs).astype(jnp.float32)
 
 
+def _quat_mul(u, v):
+    """Hamilton product of quaternions in MuJoCo's (w, x, y, z) order, over leading axes."""
+    uw, ux, uy, uz = jnp.moveaxis(u, -1, 0)
+    vw, vx, vy, vz = jnp.moveaxis(v, -1, 0)
+    return jnp.stack([uw * vw - ux * vx - uy * vy - uz * vz, uw * vx + ux * vw + uy * vz - uz * vy,
+                      uw * vy - ux * vz + uy * vw + uz * vx, uw * vz + ux * vy - uy * vx + uz * vw], axis=-1)
+
+
 _CONTEXTS = []  # every render context made in this process, kept alive (see MJXRenderer)
 
 
@@ -149,6 +157,11 @@ class MJXRenderer:
         self.mj_model = filtered_textures(env.mj_model, cfg.texture_filter)
         self.model = mjx.put_model(self.mj_model, impl="warp")
         self.template = mjx.make_data(self.mj_model, impl="warp")
+        # mujoco-mjx >= 4.1's ray tracer and BVH read geom orientations as quaternions (Warp data's geom_xquat),
+        # 4.0's as matrices (geom_xmat): both are written, the quaternions as MuJoCo's kinematics makes them
+        self._geom_xquat = hasattr(self.template._impl, "geom_xquat")
+        self._geom_body = jnp.asarray(self.mj_model.geom_bodyid)
+        self._geom_quat = jnp.asarray(self.mj_model.geom_quat, jnp.float32)
         self.context = mjx.create_render_context(
             self.mj_model, nworld=self.n_worlds, cam_res=(cfg.size, cfg.size), render_rgb=True, render_depth=False,
             cam_active=[cfg.camera], render_skybox=cfg.skybox, use_shadows=cfg.shadows,
@@ -164,7 +177,10 @@ class MJXRenderer:
         lx, ld = light_poses(self.mj_model, d)
         w = self.template.replace(geom_xpos=d.geom_xpos, geom_xmat=d.geom_xmat, cam_xpos=d.cam_xpos,
                                   cam_xmat=d.cam_xmat)
-        return w.tree_replace({"_impl.light_xpos": lx, "_impl.light_xdir": ld})
+        impl = {"_impl.light_xpos": lx, "_impl.light_xdir": ld}
+        if self._geom_xquat:  # body orientation times the geom's own, as mj_kinematics
+            impl["_impl.geom_xquat"] = _quat_mul(d.xquat[self._geom_body], self._geom_quat).astype(d.xquat.dtype)
+        return w.tree_replace(impl)
 
     def __call__(self, states) -> jax.Array:
         from mujoco import mjx
