@@ -807,10 +807,14 @@ def write_timing(run_dir, cfg, ar, totals, wall_s, n_seeds: int = 1):
                          else n_seeds * med(totals["steady_fps"]),
                          "env_ms_per_agent_step": med(totals["steady_env_ms"]),
                          "learner_wait_ms_per_agent_step": med(totals["steady_learner_ms"])},
-        "notes": "per seed (this run directory) unless '_all_seeds'; env_s: host time stepping the envs of all "
-                 "seeds (render + physics; parallel worker processes for several seeds); learner_wait_s: host time in act + update "
-                 "dispatch, i.e. waiting for the device (the update overlaps env.step); medians over episodes "
-                 "with exactly one update per agent step.",
+        "notes": "per seed (this run directory) unless '_all_seeds'; " + (
+            "env_s: host time from the mjx env step's dispatch until its rewards are on the host, which also waits "
+            "for the updates queued before it on the same device; learner_wait_s: host time in act + update "
+            "dispatch; with this backend only their sum compares with the dmc backend's; "
+            if cfg.env_backend == "mjx" else
+            "env_s: host time stepping the envs of all seeds (render + physics; parallel worker processes for "
+            "several seeds); learner_wait_s: host time in act + update dispatch, i.e. waiting for the device (the "
+            "update overlaps env.step); ") + "medians over episodes with exactly one update per agent step.",
     }
     (Path(run_dir) / "timing.json").write_text(json.dumps(out, indent=2))
 
