@@ -179,7 +179,7 @@ class MJXRenderer:
                                   cam_xmat=d.cam_xmat)
         impl = {"_impl.light_xpos": lx, "_impl.light_xdir": ld}
         if self._geom_xquat:  # body orientation times the geom's own, as mj_kinematics
-            impl["_impl.geom_xquat"] = _quat_mul(d.xquat[self._geom_body], self._geom_quat).astype(d.xquat.dtype)
+            impl["_impl.geom_xquat"] = _quat_mul(d.xquat[self._geom_body], self._geom_quat)
         return w.tree_replace(impl)
 
     def __call__(self, states) -> jax.Array:
