@@ -110,14 +110,12 @@ def make_step_fn(placement, seed_update: str):
     return jax.jit(sharded, donate_argnums=(0, 2), static_argnames="batch_size")
 
 
-@jax.jit
-def explore(states, obs, keys, step):
+def _explore(states, obs, keys, step):
     """Stochastic actions (N, A) for agent step `step` (each seed's key folded with the step: resumable)."""
     return jax.vmap(lambda s, o, k: learner.act(s, o, jax.random.fold_in(k, step)))(states, obs, keys)
 
 
-@jax.jit
-def explore_worlds(states, obs, keys, step):
+def _explore_worlds(states, obs, keys, step):
     """`explore` for several worlds per seed: obs (N, W, ...) -> actions (N, W, A), world w's key folded in too."""
     def one_seed(s, o, k):
         k = jax.random.fold_in(k, step)
@@ -125,10 +123,28 @@ def explore_worlds(states, obs, keys, step):
     return jax.vmap(one_seed)(states, obs, keys)
 
 
-@jax.jit
-def act_eval(states, obs):
+def _act_eval(states, obs):
     """Deterministic actions (N, E, A) for obs (N, E, H, W, C): each seed's policy on its E eval envs."""
     return jax.vmap(lambda s, o: learner.act(s, o, jax.random.PRNGKey(0), deterministic=True))(states, obs)
+
+
+explore, explore_worlds, act_eval = jax.jit(_explore), jax.jit(_explore_worlds), jax.jit(_act_eval)
+
+
+def make_act_fns(placement):
+    """(explore, explore_worlds, act_eval) for this placement. Seeds sharded: each a `shard_map` over the seed
+    axis, as the update, so every device acts for its own seeds only. Left to XLA's partitioner, the vmapped
+    convolutions all-gathered their weights and inputs across devices, and on the CPU backend those collectives
+    could deadlock (a 2-core CI machine: an all-reduce rendezvous that one device never joined)."""
+    if len(placement.devices) == 1:
+        return explore, explore_worlds, act_eval
+    from jax.sharding import PartitionSpec as P
+
+    def per_seed(f, *in_specs):
+        return jax.jit(jax.shard_map(f, mesh=placement.mesh, in_specs=in_specs, out_specs=P("seed")))
+
+    s = P("seed")
+    return per_seed(_explore, s, s, s, P()), per_seed(_explore_worlds, s, s, s, P()), per_seed(_act_eval, s, s)
 
 
 def stack(trees):
@@ -139,6 +155,20 @@ def stack(trees):
 def seed_slice(tree, k: int):
     """Seed k of a stacked pytree (a copy)."""
     return jax.tree_util.tree_map(lambda x: x[k], tree)
+
+
+def seed_local(tree, k: int):
+    """Seed k of a stacked pytree, read on the device that holds it: with the seeds sharded, `x[k]` would be a
+    program over all devices (a masked all-reduce), this is a slice of one device's shard."""
+    def one(x):
+        if len(x.sharding.device_set) == 1:
+            return x[k]
+        for shard in x.addressable_shards:
+            rows = range(x.shape[0])[shard.index[0]]
+            if k in rows:
+                return shard.data[k - rows.start]
+        raise ValueError(f"seed {k} is on no device of this process")
+    return jax.tree_util.tree_map(one, tree)
 
 
 def seed_abstract(tree, placement):
@@ -200,16 +230,17 @@ def zero_acc(names, n: int, placement):
 # ----------------------------------------------------------------------------------------------------------
 # evaluation
 # ----------------------------------------------------------------------------------------------------------
-def evaluate(states, pool, record: bool):
+def evaluate(states, pool, record: bool, act=act_eval):
     """One deterministic episode in each eval env of each seed, stepped in lockstep with ONE batched act call
-    per step. Returns returns (N, E) and, if `record`, the frames of each seed's first eval env."""
+    per step (`act`: `act_eval` or the placement's one from `make_act_fns`). Returns returns (N, E) and, if
+    `record`, the frames of each seed's first eval env."""
     obs = pool.eval_reset()
     n, e = obs.shape[:2]
     returns = np.zeros((n, e))
     done = np.zeros((n, e), bool)
     frames = [[np.array(obs[k, 0, ..., -3:])] for k in range(n)] if record else None
     while not done.all():
-        actions = np.asarray(act_eval(states, obs))
+        actions = np.asarray(act(states, obs))
         obs, r, d = pool.eval_step(obs, actions, ~done)
         returns += np.where(done, 0.0, r)
         done |= d
@@ -466,6 +497,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     if resume is None:
         dirs = make_run_dirs(cfgs)
     step_fn = make_step_fn(placement, seed_update)
+    explore_fn, explore_worlds_fn, act_eval_fn = make_act_fns(placement)
     ckpts = [Checkpointer(d / "checkpoints") for d in dirs]
     latest = [ck.latest_step() for ck in ckpts]
     if resume is not None and len(set(latest)) > 1:  # refused before any env or state is built
@@ -566,12 +598,12 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
         for k in np.flatnonzero(alive):
             loop_k = dict(loop, env_rng=rngs[k][0], eval_rng=rngs[k][1], np_rng=np_rngs[k].bit_generator.state,
                           last_eval_return=last_eval[k], mid_episode=mid_episode)
-            ckpts[k].save(loop["agent_step"], seed_slice(state, k), loop_k,
-                          seed_slice(buffer, k) if cfg.save_replay else None, min_free_bytes=int(1.1 * need) + (64 << 20))
+            ckpts[k].save(loop["agent_step"], seed_local(state, k), loop_k,
+                          seed_local(buffer, k) if cfg.save_replay else None, min_free_bytes=int(1.1 * need) + (64 << 20))
 
     def run_eval():
         t = time.time()
-        returns, frames = evaluate(state, pool, record=cfg.video)
+        returns, frames = evaluate(state, pool, record=cfg.video, act=act_eval_fn)
         env_step = loop["agent_step"] * spa
         for k in np.flatnonzero(alive):
             r = returns[k]
@@ -625,7 +657,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     buffer = replay.start_episode_n(buffer, obs[..., -3:])
     catchup = cfg.seed_steps if cfg.catchup_updates is None else cfg.catchup_updates
     learn_from = max(seed_agent_steps, loop.get("refill_until", 0))
-    act_fn = explore if W == 1 else explore_worlds
+    act_fn = explore_fn if W == 1 else explore_worlds_fn
     rand_shape = (action_dim,) if W == 1 else (W, action_dim)
     try:
         with _Stop() as stop:

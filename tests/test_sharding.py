@@ -2,6 +2,7 @@
 fixed when JAX starts): same metrics as all seeds on one device, checkpoint and resume included."""
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -40,14 +41,25 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+COLLECTIVES = re.compile(r"\b(all-reduce|all-gather|reduce-scatter|all-to-all|collective-permute)(-start)?\(")
+
+
 def test_seeds_sharded_over_two_devices_match_one_device(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    hlo = tmp_path / "hlo"
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2 "
+               f"--xla_dump_to={hlo} --xla_dump_hlo_as_text")
     root = Path(__file__).resolve().parents[1]
     p = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)], env=env, cwd=root, capture_output=True,
                        text=True, timeout=900)
     assert p.returncode == 0, p.stderr[-4000:]
     out = json.loads(next(line for line in p.stdout.splitlines() if line.startswith("RESULT "))[7:])
     assert "cannot be split evenly over 2 devices" in out["uneven"]
+    # every seed lives on one device, so no program of a sharded run talks across devices (stop 27's CI: a CPU
+    # all-reduce rendezvous of the seed-vmapped policy deadlocked on 2 cores)
+    programs = sorted(hlo.glob("*after_optimizations.txt"))
+    assert len(programs) > 20, programs
+    talking = [f.name for f in programs if COLLECTIVES.search(f.read_text())]
+    assert not talking, talking
     for a, b in zip(out["sharded"], out["one_device"]):
         ta, tb = read_csv(Path(a) / "train.csv"), read_csv(Path(b) / "train.csv")
         np.testing.assert_array_equal(ta["env_step"], [20, 40, 60, 80])
