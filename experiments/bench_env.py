@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -169,7 +170,7 @@ def main(argv=None) -> int:
     dev = jax.devices()[0]
     record = {"device_kind": dev.device_kind, "platform": dev.platform, "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
               "command": "python -m experiments.bench_env " + " ".join(argv if argv is not None else sys.argv[1:]),
-              "versions": {"jax": jax.__version__}, "mjx": [], "dmc": []}
+              "versions": {"jax": jax.__version__}, "xla_flags": os.environ.get("XLA_FLAGS", ""), "mjx": [], "dmc": []}
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     record["variant"] = ("physics only (no render)" if args.physics_only else
                          ", ".join([f"{args.spp}x{args.spp} rays per pixel"] * (args.spp is not None)
