@@ -170,6 +170,23 @@ def to_dict(cfg) -> dict:
 
 ENV_BACKENDS = ("dmc", "mjx")
 MJX_PHYSICS = ("jax", "warp")  # who steps the mjx backend's simulator
+MJX_PHYSICS_CHOICES = ("auto",) + MJX_PHYSICS  # auto: resolve_mjx_physics
+
+
+def resolve_mjx_physics(choice: str, platform: str | None = None) -> str:
+    """The mjx backend's simulator for `choice`: "auto" is MuJoCo Warp on a GPU (5x faster than MJX's JAX physics
+    for an env call of 3 cartpole worlds on an H100, 2-5x at 4,096 worlds: results/README.md, session 18) and
+    MJX's JAX physics elsewhere (on a CPU Warp's steps are ~30x slower); "jax" and "warp" are themselves.
+    `platform`: jax's default backend unless given."""
+    if choice not in MJX_PHYSICS_CHOICES:
+        raise ValueError(f"mjx_physics={choice!r} must be one of {', '.join(MJX_PHYSICS_CHOICES)}")
+    if choice != "auto":
+        return choice
+    if platform is None:
+        import jax
+
+        platform = jax.default_backend()
+    return "warp" if platform == "gpu" else "jax"
 
 
 @dataclass(frozen=True)
@@ -219,9 +236,10 @@ class RunConfig:
     mjx_spp: int | None = None
     """mjx backend: n x n rays per pixel (None -> the render preset's 3 x 3, chosen to match dm-control's
     pictures; 1 renders several times faster with harder edges; README)"""
-    mjx_physics: str = "jax"
-    """mjx backend: who runs the simulator steps: jax (MJX's JAX implementation) or warp (MuJoCo Warp, the
-    ray tracer's library; resets and kinematics stay in JAX; not yet measured on a GPU: README)"""
+    mjx_physics: str = "auto"
+    """mjx backend: who runs the simulator steps: jax (MJX's JAX implementation), warp (MuJoCo Warp, the ray
+    tracer's library; resets and kinematics stay in JAX) or auto (warp on a GPU, jax elsewhere:
+    `resolve_mjx_physics`; a run's config.json records the resolved choice)"""
     worlds_per_seed: int = 1
     """environments each seed trains in, stepped together (their episodes in lockstep); every agent step puts
     one transition per world into the seed's replay, and env_steps counts the steps of all of them"""
@@ -251,9 +269,9 @@ class RunConfig:
                              "--env-backend mjx (dm-control renders with OpenGL)")
         if self.mjx_spp is not None and self.mjx_spp < 1:
             raise ValueError(f"mjx_spp={self.mjx_spp} must be >= 1 (rays per pixel side)")
-        if self.mjx_physics not in MJX_PHYSICS:
-            raise ValueError(f"mjx_physics={self.mjx_physics!r} must be one of {', '.join(MJX_PHYSICS)}")
-        if self.mjx_physics != "jax" and self.env_backend != "mjx":
+        if self.mjx_physics not in MJX_PHYSICS_CHOICES:
+            raise ValueError(f"mjx_physics={self.mjx_physics!r} must be one of {', '.join(MJX_PHYSICS_CHOICES)}")
+        if self.mjx_physics == "warp" and self.env_backend != "mjx":
             raise ValueError(f"--mjx-physics {self.mjx_physics} chooses the mjx backend's simulator: it needs "
                              "--env-backend mjx (dm-control simulates with MuJoCo itself)")
         if self.worlds_per_seed < 1:

@@ -31,7 +31,7 @@ import numpy as np
 import ambs_jax
 from ambs_jax import learner, replay
 from ambs_jax.checkpoint import Checkpointer
-from ambs_jax.config import RunConfig, config_diff, run_config_from_dict, to_dict
+from ambs_jax.config import RunConfig, config_diff, resolve_mjx_physics, run_config_from_dict, to_dict
 from ambs_jax.envs import make_env
 from ambs_jax.envs.pool import Group, InProcessPool, ProcessPool, Worlds
 from ambs_jax.logging import CSVLog, TensorBoard, save_video
@@ -477,6 +477,8 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     match them, except env_steps, which may be raised; the replay keeps its capacity). `stop_after`:
     checkpoint and return once this many env steps are done; `--resume` continues exactly."""
     cfg.validate()
+    if cfg.env_backend == "mjx":  # config.json records the simulator this run uses, not "auto"
+        cfg = cfg.replace(mjx_physics=resolve_mjx_physics(cfg.mjx_physics))
     if seed_update not in SEED_UPDATES:
         raise ValueError(f"seed_update={seed_update!r}: choose one of {SEED_UPDATES}")
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))

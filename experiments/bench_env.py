@@ -120,7 +120,7 @@ def plot(record: dict, path) -> None:
 
 
 def main(argv=None) -> int:
-    from ambs_jax.config import MJX_PHYSICS
+    from ambs_jax.config import MJX_PHYSICS_CHOICES, resolve_mjx_physics
 
     p = argparse.ArgumentParser(prog="python -m experiments.bench_env", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -144,9 +144,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-shadows", action="store_true", help="render without shadow rays")
     p.add_argument("--physics-only", action="store_true",
                    help="step the worlds without rendering (the render's cost is the difference)")
-    p.add_argument("--physics", choices=MJX_PHYSICS, default="jax",
+    p.add_argument("--physics", choices=MJX_PHYSICS_CHOICES, default="auto",
                    help="who runs the simulator steps (experiments.run --mjx-physics): MJX's JAX implementation "
-                        "(default) or MuJoCo Warp")
+                        "(jax), MuJoCo Warp (warp), or auto (default: warp on a GPU, jax elsewhere)")
     p.add_argument("--png", default=None, help="bar plot of the results (PNG)")
     p.add_argument("--replot", metavar="JSON", default=None,
                    help="measure nothing: draw --png from a JSON this tool wrote earlier")
@@ -167,6 +167,7 @@ def main(argv=None) -> int:
         print(f"error: {missing}", file=sys.stderr)
         return 2
     worlds = [int(x) for x in args.worlds.split(",") if x.strip()]
+    args.physics = resolve_mjx_physics(args.physics)  # the JSON records the simulator that ran
     dev = jax.devices()[0]
     record = {"device_kind": dev.device_kind, "platform": dev.platform, "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
               "command": "python -m experiments.bench_env " + " ".join(argv if argv is not None else sys.argv[1:]),

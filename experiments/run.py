@@ -20,7 +20,7 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ambs_jax.config import ENV_BACKENDS, MJX_PHYSICS, RunConfig
+    from ambs_jax.config import ENV_BACKENDS, MJX_PHYSICS_CHOICES, RunConfig
 
     d = RunConfig()
     p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
@@ -45,9 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     a("--mjx-spp", type=int, metavar="N",
       help="mjx backend: N x N rays per pixel (default 3, the preset chosen to match dm-control's pictures; 1 is "
            "several times faster with harder edges: README)")
-    a("--mjx-physics", choices=MJX_PHYSICS,
-      help="mjx backend: the simulator steps in MJX's JAX implementation (default) or in MuJoCo Warp (resets and "
-           "kinematics stay in JAX; not yet measured on a GPU: README)")
+    a("--mjx-physics", choices=MJX_PHYSICS_CHOICES,
+      help="mjx backend: the simulator steps in MuJoCo Warp (warp) or MJX's JAX implementation (jax); default "
+           "auto: warp on a GPU (~5x faster a call there), jax on a CPU (where Warp is ~30x slower); resets and "
+           "kinematics stay in JAX either way (README)")
     a("--worlds-per-seed", type=int, metavar="W",
       help="environments each seed trains in, stepped together (default 1, the paper's); every agent step adds "
            "W transitions to the seed's replay and --env-steps counts all of them")

@@ -130,7 +130,10 @@ def test_mjx_training_run_writes_everything(tmp_path):
     ev = (d / "eval.csv").read_text().splitlines()
     assert len(ev) == 2 and ev[1].startswith("1000,")
     assert (d / "videos" / "eval_00001000.gif").stat().st_size > 1000
-    assert json.loads((d / "config.json").read_text())["run"]["env_backend"] == "mjx"
+    saved = json.loads((d / "config.json").read_text())["run"]
+    assert saved["env_backend"] == "mjx"
+    assert cfg.mjx_physics == "auto" and saved["mjx_physics"] == "jax"  # auto, resolved on the CPU
+    assert pool.env.physics == "jax"
     assert Checkpointer(d / "checkpoints").latest_step() == 40
     cols = train[0].split(",")
     row = dict(zip(cols, train[1].split(",")))

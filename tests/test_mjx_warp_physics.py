@@ -45,8 +45,20 @@ def test_warp_physics_is_chosen_and_refused_clearly(tmp_path):
     assert MJXPool([cfg.validate()]).env.physics == "warp"
     with pytest.raises(ValueError, match="needs --env-backend mjx"):
         cfg.replace(env_backend="dmc").validate()
-    with pytest.raises(ValueError, match="must be one of jax, warp"):
+    with pytest.raises(ValueError, match="must be one of auto, jax, warp"):
         cfg.replace(mjx_physics="mujoco").validate()
+    cfg.replace(env_backend="dmc", mjx_physics="auto").validate()  # the default: nothing to choose for dmc
+    cfg.replace(env_backend="dmc", mjx_physics="jax").validate()  # what dm-control runs' config.json held
     assert MJXPool([cfg.replace(task="reacher_easy")]).env.physics == "warp"  # its target: reward + pictures only
     with pytest.raises(ValueError, match="unknown mjx physics"):
         mjx_env.MJXEnv("cheetah_run", physics="c")
+
+
+def test_auto_physics_is_warp_on_a_gpu_only():
+    from ambs_jax.config import resolve_mjx_physics
+
+    assert [resolve_mjx_physics("auto", p) for p in ("gpu", "cpu", "tpu")] == ["warp", "jax", "jax"]
+    assert resolve_mjx_physics("jax", "gpu") == "jax" and resolve_mjx_physics("warp", "cpu") == "warp"
+    assert resolve_mjx_physics("auto") == ("warp" if jax.default_backend() == "gpu" else "jax")
+    with pytest.raises(ValueError, match="must be one of auto, jax, warp"):
+        resolve_mjx_physics("mjwarp", "gpu")

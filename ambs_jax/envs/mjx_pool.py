@@ -62,6 +62,7 @@ def programs(task: str, action_repeat: int | None, n_worlds: int, frame_stack: i
 
 class MJXPool:
     def __init__(self, cfgs, frame_stack: int = 3, render=None):
+        from ambs_jax.config import resolve_mjx_physics
         from ambs_jax.envs import mjx_env
         from ambs_jax.envs.mjx_render import render_config, require_warp
 
@@ -74,7 +75,8 @@ class MJXPool:
         self.n, self.e, self.k = len(cfgs), int(cfg.eval_episodes), int(frame_stack)
         self.w = int(cfg.worlds_per_seed)
         self.render_config = rc = render or render_config(cfg.task, samples_per_pixel=cfg.mjx_spp)
-        build = lambda n: programs(cfg.task, cfg.action_repeat, n, self.k, rc, cfg.mjx_physics)  # noqa: E731
+        physics = resolve_mjx_physics(cfg.mjx_physics)
+        build = lambda n: programs(cfg.task, cfg.action_repeat, n, self.k, rc, physics)  # noqa: E731
         self.env, _, *self._train_fns = build(self.n * self.w)
         self._eval_fns = build(self.n * self.e)[2:]
         self.keys = [[jax.random.key(c.seed), jax.random.key(c.seed + EVAL_SEED_OFFSET)] for c in cfgs]

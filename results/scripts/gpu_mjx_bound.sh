@@ -10,6 +10,7 @@ nvidia-smi --query-gpu=name --format=csv,noheader; date -u
 b=${1:-90}
 for v in "--physics-only" "--physics-only --physics warp" "--physics warp" "--spp 1"; do
   tag=$(echo "$v" | tr -d ' -')
+  [[ "$v" == *warp* ]] || v="$v --physics jax"  # bench_env's default physics is auto (Warp on a GPU)
   timeout $((b + 45)) python -m experiments.bench_env --tasks walker_walk,cheetah_run,ball_in_cup_catch \
     --worlds 4096 --iters 5 --windows 3 --warmup 1 --budget-s "$b" $v --out "$OUT/env_mjx_$tag.json" 2>&1 \
     | grep -E "^\[env\]|rror|Traceback"

@@ -15,6 +15,7 @@ for v in "|" "|--physics-only" "$graphs|" "$graphs|--physics-only" "|--physics-o
   flags=${v%%|*}; args=${v#*|}
   tag=$(echo "${flags:+graphs}$args" | tr -d ' -'); tag=${tag:-full}
   if [ -n "$only" ] && [[ ",$only," != *",$tag,"* ]]; then continue; fi
+  [[ "$args" == *warp* ]] || args="$args --physics jax"  # bench_env's default physics is auto (Warp on a GPU)
   XLA_FLAGS="$flags" timeout $((b + 60)) python -m experiments.bench_env --tasks cartpole_swingup --worlds "$worlds" \
     --iters 10 --windows 3 --warmup 2 --budget-s "$b" $args --out "$OUT/env_mjx_fixed_$tag.json" 2>&1 \
     | grep -E "^\[env\]|rror|Traceback"

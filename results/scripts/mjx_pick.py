@@ -1,8 +1,9 @@
 """Pick the fastest mjx configuration from `gpu_mjx_fixed.sh`'s JSONs (in the directory given): prints two lines,
-the XLA_FLAGS and the extra `experiments.run` flags, for `gpu_mjx_learn.sh`. The candidates: MJX's JAX physics as
-is, the same with XLA command buffers (the `graphs` variant), and MuJoCo Warp's physics (`--mjx-physics warp`,
-its full call estimated as the JAX full call minus the JAX physics plus Warp's). A candidate replaces the default
-only when it is at least 15 % faster; the choice and its numbers go to stderr."""
+the XLA_FLAGS and the extra `experiments.run` flags. Session 18 ran it on an H100; it picked Warp's physics, which
+is now what `--mjx-physics auto` runs on a GPU. The candidates: MJX's JAX physics as is, the same with XLA command
+buffers (the `graphs` variant), and MuJoCo Warp's physics (its full call estimated as the JAX full call minus the
+JAX physics plus Warp's). A candidate replaces JAX physics only when it is at least 15 % faster; the choice and
+its numbers go to stderr."""
 
 import json
 import os
@@ -26,10 +27,10 @@ pj, _ = ms("physicsonly")
 pw, _ = ms("physicsonlyphysicswarp")
 cands = []
 if graphs is not None:
-    cands.append((graphs, gflags, "", "XLA command buffers"))
+    cands.append((graphs, gflags, "--mjx-physics jax", "XLA command buffers"))
 if None not in (full, pj, pw):
     cands.append((full - pj + pw, "", "--mjx-physics warp", "Warp physics (estimated)"))
-pick = ("", "", "defaults")
+pick = ("", "--mjx-physics jax", "JAX physics")
 if full is not None and cands:
     best = min(cands)
     if best[0] < 0.85 * full:
