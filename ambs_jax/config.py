@@ -232,7 +232,7 @@ class RunConfig:
     """evaluation clips (disjoint from training); None = the default for the training source"""
     allow_background_overlap: bool = False
     env_backend: str = "dmc"
-    """dmc (dm-control, OpenGL; the paper's pictures) | mjx (MJX physics + Warp ray tracing on the device)"""
+    """dmc (dm-control, OpenGL; the paper's pictures) | mjx (MJX / Warp physics + Warp ray tracing on the device)"""
     mjx_spp: int | None = None
     """mjx backend: n x n rays per pixel (None -> the render preset's 3 x 3, chosen to match dm-control's
     pictures; 1 renders several times faster with harder edges; README)"""

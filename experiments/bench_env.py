@@ -1,5 +1,5 @@
-"""Agent steps per second of the mjx backend's environment alone: N worlds stepped (MJX physics, the task's action
-repeat) and ray-traced (84x84, camera 0, the frame stack pushed) in one jitted call, for each task and N.
+"""Agent steps per second of the mjx backend's environment alone: N worlds stepped (MJX or Warp physics, the task's
+action repeat) and ray-traced (84x84, camera 0, the frame stack pushed) in one jitted call, for each task and N.
 
     python -m experiments.bench_env --tasks cheetah_run,walker_walk --worlds 1024,4096,8192 --out results/env_<card>.json
 
@@ -111,7 +111,7 @@ def plot(record: dict, path) -> None:
     ax.set_xticks(range(len(tasks)), [t.replace("_", "\n", 1) for t in tasks], fontsize=8)
     ax.set_ylabel("agent steps / s (env alone)")
     ax.set_ylim(top=ax.get_ylim()[1] * 8)
-    ax.set_title(f"mjx env (MJX physics + Warp ray tracing, 84x84) vs one dm-control env\n{record['device_kind']}, "
+    ax.set_title(f"mjx env ({record.get('variant', '')}, Warp ray tracing, 84x84) vs one dm-control env\n{record['device_kind']}, "
                  f"{record['date'][:10]}", fontsize=9)
     ax.legend(fontsize=7, loc="upper right", ncol=len(series))
     fig.tight_layout()

@@ -39,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
       help="how several seeds' updates share one call: unroll (default; each seed runs one-seed kernels) or "
            "vmap (one batched graph with grouped convolutions: slower, see results/README.md)")
     a("--env-backend", choices=ENV_BACKENDS,
-      help="dmc (default: dm-control physics + OpenGL, the paper's pictures) or mjx (MJX physics + Warp ray "
+      help="dmc (default: dm-control physics + OpenGL, the paper's pictures) or mjx (MJX / Warp physics + Warp ray "
            "tracing, every world on the device, frames straight into the device replay; clean backgrounds; "
            "needs pip install 'ambs_jax[mjx]'; README says how its pictures differ)")
     a("--mjx-spp", type=int, metavar="N",
