@@ -97,13 +97,15 @@ def plot(record: dict, path) -> None:
     tasks = list(dict.fromkeys([r["task"] for r in record["mjx"]] + [r["task"] for r in record["dmc"]]))
     worlds = sorted({r["worlds"] for r in record["mjx"]})
     series = [(f"mjx, {n:,} worlds", {r["task"]: r["agent_steps_per_s"] for r in record["mjx"] if r["worlds"] == n})
-              for n in worlds] + [("dm-control, 1 env", {r["task"]: r["agent_steps_per_s"] for r in record["dmc"]})]
+              for n in worlds]
+    if record["dmc"]:
+        series.append(("dm-control, 1 env", {r["task"]: r["agent_steps_per_s"] for r in record["dmc"]}))
     fig, ax = plt.subplots(figsize=(1.6 * len(tasks) + 2, 4.2))
     width = 0.8 / len(series)
     for i, (label, vals) in enumerate(series):
         xs = [j + (i - (len(series) - 1) / 2) * width for j, t in enumerate(tasks) if t in vals]
         ys = [vals[t] for t in tasks if t in vals]
-        bars = ax.bar(xs, ys, width, label=label)
+        bars = ax.bar(xs, ys, width, label=label, color="0.55" if label.startswith("dm-control") else f"C{i}")
         for b, y in zip(bars, ys):
             ax.text(b.get_x() + b.get_width() / 2, y * 1.08, f"{y:,.0f}", ha="center", va="bottom", fontsize=6,
                     rotation=90)
@@ -111,7 +113,10 @@ def plot(record: dict, path) -> None:
     ax.set_xticks(range(len(tasks)), [t.replace("_", "\n", 1) for t in tasks], fontsize=8)
     ax.set_ylabel("agent steps / s (env alone)")
     ax.set_ylim(top=ax.get_ylim()[1] * 8)
-    ax.set_title(f"mjx env ({record.get('variant', '')}, Warp ray tracing, 84x84) vs one dm-control env\n{record['device_kind']}, "
+    physics = "/".join(sorted({r.get("physics", "jax") for r in record["mjx"]}))  # old records: JAX physics
+    variant = record.get("variant", "task presets").split(", ")[0]
+    ax.set_title(f"mjx env ({physics} physics, {variant}, Warp ray tracing, 84x84) vs one dm-control env\n"
+                 f"{record['device_kind']}, "
                  f"{record['date'][:10]}", fontsize=9)
     ax.legend(fontsize=7, loc="upper right", ncol=len(series))
     fig.tight_layout()
