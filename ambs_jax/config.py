@@ -175,7 +175,7 @@ MJX_PHYSICS_CHOICES = ("auto",) + MJX_PHYSICS  # auto: resolve_mjx_physics
 
 def resolve_mjx_physics(choice: str, platform: str | None = None) -> str:
     """The mjx backend's simulator for `choice`: "auto" is MuJoCo Warp on a GPU (5x faster than MJX's JAX physics
-    for an env call of 3 cartpole worlds on an H100, 2-5x at 4,096 worlds: results/README.md, session 18) and
+    for an env call of 3 cartpole worlds on an H100, 1.1-4.9x at 4,096 worlds: results/README.md, session 18) and
     MJX's JAX physics elsewhere (on a CPU Warp's steps are ~30x slower); "jax" and "warp" are themselves.
     `platform`: jax's default backend unless given."""
     if choice not in MJX_PHYSICS_CHOICES:
