@@ -114,7 +114,7 @@ def plot(record: dict, path) -> None:
     ax.set_ylabel("agent steps / s (env alone)")
     ax.set_ylim(top=ax.get_ylim()[1] * 8)
     physics = "/".join(sorted({r.get("physics", "jax") for r in record["mjx"]}))  # old records: JAX physics
-    variant = record.get("variant", "task presets").split(", ")[0]
+    variant = ", ".join(v for v in record.get("variant", "task presets").split(", ") if not v.endswith(" physics"))
     ax.set_title(f"mjx env ({physics} physics, {variant}, Warp ray tracing, 84x84) vs one dm-control env\n"
                  f"{record['device_kind']}, "
                  f"{record['date'][:10]}", fontsize=9)
