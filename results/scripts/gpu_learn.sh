@@ -5,6 +5,8 @@
 set -u
 task=$1; seeds=$2; steps=$3; lim=$4; shift 4
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+# a resume on the warm machine reuses the first call's compiled programs (session 19: 17 s to the first evaluation, not 57)
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache} JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2
 nvidia-smi --query-gpu=name --format=csv,noheader; date -u
 name="${task}_${seeds}seeds_${steps}$(echo "$@" | tr -d ' -')"
 if [ -d "/tmp/runs/$name" ]; then
