@@ -5,7 +5,9 @@ Per agent step the host (1) gets the action (the policy's jitted `act`, or unifo
 (2) dispatches ONE jitted call that samples a batch from the device replay and runs the update (returning
 immediately: JAX dispatch is asynchronous), (3) steps dm-control on the CPU while the device computes, and
 (4) dispatches the replay insertion of the new frame. The update samples before the new transition is added,
-the released code's order. Learner metrics are summed on the device and fetched once per episode.
+the released code's order. Learner metrics are summed on the device and fetched once per episode. With the mjx
+backend (3) is one more device call, and actions and rewards stay on the device: the host waits for nothing
+within an episode, so it queues steps ahead and the device never idles between them.
 
 Several worlds per seed (`RunConfig.worlds_per_seed` W > 1): an agent step acts in all W worlds at once (one
 batched `act`), inserts their W transitions together (the replay's stride) and is followed by
@@ -660,6 +662,11 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     catchup = cfg.seed_steps if cfg.catchup_updates is None else cfg.catchup_updates
     learn_from = max(seed_agent_steps, loop.get("refill_until", 0))
     act_fn = explore_fn if W == 1 else explore_worlds_fn
+    # the mjx backend keeps actions and rewards on the device, so the host queues agent steps without waiting
+    # for them (it waits once an episode, for the metrics); the dmc backend's envs need host actions
+    on_device = hasattr(pool, "step_on_device")
+    env_step_fn = pool.step_on_device if on_device else pool.step
+    masked = jnp.where if on_device else np.where
     rand_shape = (action_dim,) if W == 1 else (W, action_dim)
     try:
         with _Stop() as stop:
@@ -671,7 +678,9 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                 if step < learn_from:
                     action = np.stack([r.uniform(-1.0, 1.0, rand_shape).astype(np.float32) for r in np_rngs])
                 else:
-                    action = np.asarray(act_fn(state, obs, k_act, step))
+                    action = act_fn(state, obs, k_act, step)
+                    if not on_device:
+                        action = np.asarray(action)
                     n_up = catchup if (step == learn_from and catchup > 0) else per_step
                     sched = jnp.int32(step)
                     if loop.get("catchup_remaining"):  # a catch-up interrupted by a signal: finish it first
@@ -686,15 +695,15 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                                 break
                         state, acc = step_fn(state, buffer, acc, sched, batch_size=cfg.batch_size)
                 if not alive.all():  # a diverged seed's NaN actions would upset its simulator
-                    action = np.where(alive.reshape((n,) + (1,) * (action.ndim - 1)), action, 0.0).astype(np.float32)
+                    action = masked(alive.reshape((n,) + (1,) * (action.ndim - 1)), action, 0.0).astype(np.float32)
                 t1 = time.time()
-                obs, reward, done = pool.step(action)
+                obs, reward, done = env_step_fn(action)
                 t2 = time.time()
                 buffer = replay.add_n(buffer, action, reward.astype(np.float32), obs[..., -3:])
                 t_learn += t1 - t0
                 t_env += t2 - t1
                 totals["agent_steps"] += 1
-                ep_return += reward
+                ep_return = ep_return + reward  # a device array with the mjx backend, fetched at the episode's end
                 ep_steps += 1
                 loop["agent_step"] = step + 1
                 if bar is not None:
@@ -711,6 +720,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                 env_step = loop["agent_step"] * spa
                 loop["wall_time"] = time.time() - wall0
                 m = jax.device_get(acc)
+                ep_return = np.asarray(ep_return, np.float64)
                 n_done = int(m.pop("n_updates")[0])
                 dt = time.time() - t_start_episode
                 shared = {"env_step": env_step, "agent_step": loop["agent_step"], "episode": loop["episode"],
@@ -842,9 +852,9 @@ def write_timing(run_dir, cfg, ar, totals, wall_s, n_seeds: int = 1):
                          "env_ms_per_agent_step": med(totals["steady_env_ms"]),
                          "learner_wait_ms_per_agent_step": med(totals["steady_learner_ms"])},
         "notes": "per seed (this run directory) unless '_all_seeds'; " + (
-            "env_s: host time from the mjx env step's dispatch until its rewards are on the host, which also waits "
-            "for the updates queued before it on the same device; learner_wait_s: host time in act + update "
-            "dispatch; with this backend only their sum compares with the dmc backend's; "
+            "env_s and learner_wait_s: host time dispatching the mjx env steps and act + update (the host does "
+            "not wait for them: it queues an episode's steps and waits once, for its metrics), so with this "
+            "backend only the frame rates compare with the dmc backend's; "
             if cfg.env_backend == "mjx" else
             "env_s: host time stepping the envs of all seeds (render + physics; parallel worker processes for "
             "several seeds); learner_wait_s: host time in act + update dispatch, i.e. waiting for the device (the "

@@ -124,6 +124,26 @@ def test_mjx_training_run_writes_everything(tmp_path):
     pool.set_rng_state(0, rng[0])
     np.testing.assert_array_equal(np.asarray(pool.reset()), np.asarray(again))
 
+    # step_on_device (the loop's call): the same episode as step, rewards left on the device, dones counted on
+    # the host (True at the 40th agent step only, where the simulator's time limit agrees)
+    twin = MJXPool([cfg])
+    pool.set_rng_state(0, rng[0])
+    twin.set_rng_state(0, rng[0])
+    np.testing.assert_array_equal(np.asarray(pool.reset()), np.asarray(twin.reset()))
+    actions = np.random.default_rng(0).uniform(-1, 1, (40, 1, 1)).astype(np.float32)
+    for i, a in enumerate(actions):
+        o_host, r_host, d_host = pool.step(a)
+        o_dev, r_dev, d_dev = twin.step_on_device(jnp.asarray(a))
+        assert isinstance(r_dev, jax.Array) and r_dev.dtype == jnp.float32 and r_dev.shape == (1,)
+        assert isinstance(d_dev, np.ndarray) and d_dev.shape == (1,) and d_dev[0] == (i == 39)
+        np.testing.assert_array_equal(d_dev, d_host)
+        np.testing.assert_allclose(np.asarray(r_dev), r_host, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(o_dev), np.asarray(o_host))
+    twin.reset()
+    twin._t = 39  # a count out of step with the simulator is caught at the episode's end
+    with pytest.raises(RuntimeError, match="did not end at agent step 40"):
+        twin.step_on_device(jnp.zeros((1, 1)))
+
     d = training.train(cfg, progress=False, quiet=True)
     train = (d / "train.csv").read_text().splitlines()
     assert len(train) == 2 and train[1].startswith("1000,40,0,")

@@ -4,8 +4,10 @@ replay buffer without visiting the host (`experiments.run --env-backend mjx`).
 
 It answers the same calls as `ambs_jax.envs.pool`'s pools (`spaces`, `reset`, `step`, `eval_reset`,
 `eval_step`, RNG state for resume), so `training.train` runs it unchanged, with two differences: observations are
-device arrays (uint8, (seeds, H, W, 3k), channels last, oldest frame first, as dm-control's), and only the
-rewards and done flags (a few bytes a step) come to the host. Each seed trains in `worlds_per_seed` worlds (default
+device arrays (uint8, (seeds, H, W, 3k), channels last, oldest frame first, as dm-control's), and `step_on_device`
+(what the loop calls) leaves the rewards on the device too: episodes have a fixed length, so the host knows when
+one ends without asking the device, and the host never waits for a training step (`step`, for callers that want
+host rewards, does). Each seed trains in `worlds_per_seed` worlds (default
 one, the released code's one environment; several: observations (seeds, W, H, W, 3k), rewards and dones
 (seeds, W)); the `eval_episodes` evaluation worlds of every seed step together in one call.
 
@@ -81,6 +83,7 @@ class MJXPool:
         self._eval_fns = build(self.n * self.e)[2:]
         self.keys = [[jax.random.key(c.seed), jax.random.key(c.seed + EVAL_SEED_OFFSET)] for c in cfgs]
         self._train = self._eval = None  # (EnvState batch, frame stacks) / EnvState batch
+        self._t = 0  # agent steps since the training worlds' reset
         self._all_live = jnp.ones((self.n * self.w,), bool)  # the training worlds always step
 
     def _draw(self, which: int, per_seed: int):
@@ -104,16 +107,32 @@ class MJXPool:
 
     def reset(self):
         states, stacks = self._train_fns[0](self._draw(0, self.w))
-        self._train = (states, stacks)
+        self._train, self._t = (states, stacks), 0
         return self._per_seed(stacks)
 
-    def step(self, actions):
+    def _step(self, actions):
         states, stacks = self._train
         actions = jnp.asarray(actions, jnp.float32).reshape((self.n * self.w, -1))
         states, stacks, reward, done = self._train_fns[1](states, stacks, actions, self._all_live)
         self._train = (states, stacks)
-        return (self._per_seed(stacks), self._per_seed(np.asarray(reward, np.float64)),
-                self._per_seed(np.asarray(done)))
+        self._t += 1
+        return self._per_seed(stacks), self._per_seed(reward), self._per_seed(done)
+
+    def step(self, actions):
+        """(obs on the device, rewards (float64) and dones on the host): waits for the step."""
+        obs, reward, done = self._step(actions)
+        return obs, np.asarray(reward, np.float64), np.asarray(done)
+
+    def step_on_device(self, actions):
+        """(obs, rewards (float32), both on the device, and dones on the host, from the step count: every world
+        of the pool reset together and episodes last `episode_agent_steps`). Nothing waits for the device but
+        the episode's last step, which checks the host's count against the simulator's time limit."""
+        obs, reward, done = self._step(actions)
+        ends = self._t >= self.env.episode_agent_steps
+        if ends and not np.asarray(done).all():
+            raise RuntimeError(f"the mjx worlds' episodes did not end at agent step {self._t} "
+                               f"({self.env.episode_agent_steps} expected)")
+        return obs, reward, np.full(done.shape, ends)
 
     def eval_reset(self):
         states, stacks = self._eval_fns[0](self._draw(1, self.e))
