@@ -7,7 +7,7 @@ immediately: JAX dispatch is asynchronous), (3) steps dm-control on the CPU whil
 (4) dispatches the replay insertion of the new frame. The update samples before the new transition is added,
 the released code's order. Learner metrics are summed on the device and fetched once per episode. With the mjx
 backend (3) is one more device call, and actions and rewards stay on the device: the host waits for nothing
-within an episode, so it queues steps ahead and the device never idles between them.
+within an episode, so it can queue steps ahead of the device instead of leaving it idle between them.
 
 Several worlds per seed (`RunConfig.worlds_per_seed` W > 1): an agent step acts in all W worlds at once (one
 batched `act`), inserts their W transitions together (the replay's stride) and is followed by

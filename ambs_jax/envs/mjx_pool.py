@@ -7,9 +7,9 @@ It answers the same calls as `ambs_jax.envs.pool`'s pools (`spaces`, `reset`, `s
 device arrays (uint8, (seeds, H, W, 3k), channels last, oldest frame first, as dm-control's), and `step_on_device`
 (what the loop calls) leaves the rewards on the device too: episodes have a fixed length, so the host knows when
 one ends without asking the device, and the host never waits for a training step (`step`, for callers that want
-host rewards, does). Each seed trains in `worlds_per_seed` worlds (default
-one, the released code's one environment; several: observations (seeds, W, H, W, 3k), rewards and dones
-(seeds, W)); the `eval_episodes` evaluation worlds of every seed step together in one call.
+host rewards, does). Each seed trains in `worlds_per_seed` worlds (default one, the released code's one
+environment; several: observations (seeds, W, H, W, 3k), rewards and dones (seeds, W)); the `eval_episodes`
+evaluation worlds of every seed step together in one call.
 
 Every world of a pool starts its episodes together and all episodes last 1,000 env steps, as the loop needs.
 Randomness: seed s's training worlds draw their resets from jax.random.key(s), its evaluation worlds from
