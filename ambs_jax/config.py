@@ -173,13 +173,17 @@ MJX_PHYSICS = ("jax", "warp")  # who steps the mjx backend's simulator
 MJX_PHYSICS_CHOICES = ("auto",) + MJX_PHYSICS  # auto: resolve_mjx_physics
 
 
+def check_mjx_physics(choice: str) -> None:
+    if choice not in MJX_PHYSICS_CHOICES:
+        raise ValueError(f"mjx_physics={choice!r} must be one of {', '.join(MJX_PHYSICS_CHOICES)}")
+
+
 def resolve_mjx_physics(choice: str, platform: str | None = None) -> str:
     """The mjx backend's simulator for `choice`: "auto" is MuJoCo Warp on a GPU (5x faster than MJX's JAX physics
     for an env call of 3 cartpole worlds on an H100, 1.1-4.9x at 4,096 worlds: results/README.md, session 18) and
     MJX's JAX physics elsewhere (on a CPU Warp's steps are ~30x slower); "jax" and "warp" are themselves.
     `platform`: jax's default backend unless given."""
-    if choice not in MJX_PHYSICS_CHOICES:
-        raise ValueError(f"mjx_physics={choice!r} must be one of {', '.join(MJX_PHYSICS_CHOICES)}")
+    check_mjx_physics(choice)
     if choice != "auto":
         return choice
     if platform is None:
@@ -269,8 +273,7 @@ class RunConfig:
                              "--env-backend mjx (dm-control renders with OpenGL)")
         if self.mjx_spp is not None and self.mjx_spp < 1:
             raise ValueError(f"mjx_spp={self.mjx_spp} must be >= 1 (rays per pixel side)")
-        if self.mjx_physics not in MJX_PHYSICS_CHOICES:
-            raise ValueError(f"mjx_physics={self.mjx_physics!r} must be one of {', '.join(MJX_PHYSICS_CHOICES)}")
+        check_mjx_physics(self.mjx_physics)
         if self.mjx_physics == "warp" and self.env_backend != "mjx":
             raise ValueError(f"--mjx-physics {self.mjx_physics} chooses the mjx backend's simulator: it needs "
                              "--env-backend mjx (dm-control simulates with MuJoCo itself)")
