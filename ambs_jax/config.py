@@ -266,6 +266,10 @@ class RunConfig:
             raise ValueError(f"background={self.background!r} must be one of none, video, davis")
         if self.env_backend not in ENV_BACKENDS:
             raise ValueError(f"env_backend={self.env_backend!r} must be one of {', '.join(ENV_BACKENDS)}")
+        if self.episode_agent_steps is not None and not self.task.startswith("synthetic"):
+            raise ValueError(f"episode_agent_steps={self.episode_agent_steps} sets the synthetic task's episode "
+                             f"length; {self.task}'s episodes are dm-control's 1,000 simulator steps: drop "
+                             "--episode-agent-steps or use --task synthetic")
         if self.seed_steps < 1:
             raise ValueError("seed_steps must be >= 1: the replay needs data before the first update")
         if self.mjx_spp is not None and self.env_backend != "mjx":

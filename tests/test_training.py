@@ -149,6 +149,9 @@ def test_cli_errors(tmp_path, capsys):
     assert "cheetah_run" in err and "Did you mean" in err
     assert run.main(["--task", "synthetic", "--batch-size", "0"]) == 2
     assert "batch_size=0 must be >= 1" in capsys.readouterr().err
+    # --episode-agent-steps shortens only the synthetic task's episodes; on a dm-control task it was ignored
+    assert run.main(["--task", "cheetah_run", "--episode-agent-steps", "50", "--log-dir", str(tmp_path)]) == 2
+    assert "drop --episode-agent-steps" in capsys.readouterr().err and not list(tmp_path.iterdir())
     assert run.main(["--resume", str(tmp_path / "nope")]) == 2
     assert "no config.json" in capsys.readouterr().err
     (tmp_path / "bad").mkdir()
