@@ -134,7 +134,7 @@ def test_several_worlds_per_seed(tmp_path):
     for col in ("episode_return", "critic_loss", "actor_loss"):
         np.testing.assert_allclose(t2[col], read_csv(ref / "train.csv")[col], rtol=1e-4, err_msg=col)
     with pytest.raises(ValueError, match="clean backgrounds only"):
-        cfg.replace(task="cheetah_run", background="video").validate()
+        cfg.replace(task="cheetah_run", background="video", episode_agent_steps=None).validate()
 
 
 def test_resume_refuses_other_config(finished_run):
