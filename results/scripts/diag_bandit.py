@@ -14,12 +14,11 @@ obs = rng.integers(0, 256, (N, 84, 84, 9), dtype=np.uint8)
 acts = rng.uniform(-1, 1, (N, A)).astype(np.float32)
 rew = (scale * (1 - np.mean((acts - astar) ** 2, -1))).astype(np.float32)
 s = learner.create(tiny_config(), (84, 84, 9), A, jax.random.PRNGKey(0))
-upd = learner.update
 for it in range(1001):
     idx = rng.integers(0, N, B)
     b = learner.Batch(obs=jnp.asarray(obs[idx]), action=jnp.asarray(acts[idx]), reward=jnp.asarray(rew[idx]),
                       next_obs=jnp.asarray(obs[rng.integers(0, N, B)]))
-    s, m = upd(s, b, jnp.int32(it))
+    s, m = learner.update(s, b, jnp.int32(it))
     if it % 500 == 0:
         a = np.asarray(learner.act(s, jnp.asarray(obs[:8]), jax.random.PRNGKey(1), deterministic=True))
         print(it, "err", float(np.abs(a - astar).mean()), "entropy", float(m["entropy"]), "alpha", float(m["alpha"]), "q", float(m["q1"]))

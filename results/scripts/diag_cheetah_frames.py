@@ -1,8 +1,9 @@
 """Session 20 check (CPU): does moving the cheetah forward change its camera-0 frame alike in dm-control and the
-mjx renderer? (The camera tracks the torso, so the motion shows in the floor.) usage: PYTHONPATH=. python
+mjx renderer? (The camera tracks the torso, so the motion shows in the floor.) The state: cheetah's reset pose with
+its root at x0 + dx, x0 where 40 random agent steps left it. usage: PYTHONPATH=. python
 results/scripts/diag_cheetah_frames.py -> mean |diff| per pixel for 0.05 / 0.2 / 1.0 m, and /tmp/diag/shift.png."""
 import os
-import numpy as np, jax, mujoco
+import numpy as np, jax
 from ambs_jax.envs import ensure_gl_backend
 ensure_gl_backend()
 from ambs_jax.envs import mjx_env
@@ -17,10 +18,8 @@ ph = dm.physics
 x0 = ph.data.qpos[0].copy()
 out = {}
 for dx in [0.0, 0.05, 0.2, 1.0]:
-    with ph.reset_context():
-        pass
-    ph.data.qpos[0] = x0 + dx
-    mujoco.mj_forward(ph.model.ptr, ph.data.ptr)
+    with ph.reset_context():  # mj_resetData on entry, mj_forward on exit
+        ph.data.qpos[0] = x0 + dx
     ref = ph.render(84, 84, camera_id=0)
     st = jax.tree_util.tree_map(lambda x: x[None], env.from_dm_control(ph))
     mj = np.asarray(renderer(st))[0]
