@@ -112,6 +112,10 @@ class LearnerConfig:
             v = getattr(self, name)
             if not 0.0 < v <= 1.0:
                 raise ValueError(f"{name}={v} must lie in (0, 1]")
+        for name in ("critic_lr", "encoder_lr", "model_lr", "actor_lr", "alpha_lr", "init_temperature"):
+            v = getattr(self, name)
+            if not v > 0.0:  # also catches nan
+                raise ValueError(f"{name}={v} must be > 0")
         for name in ("actor_update_every", "target_update_every", "reward_dim", "dynamics_dim", "hidden_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")

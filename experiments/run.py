@@ -75,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
       help="compute dtype of the conv trunk (params, heads, losses stay float32). bfloat16: 1.27x faster update on "
            "an H100; it learned as float32 did on cartpole_swingup (3 seeds, 100K: results/README.md), the only "
            "task checked so far. Default float32")
+    a("--alpha-lr", type=float, metavar="LR",
+      help="learning rate of the temperature (log alpha) (default 1e-4, the paper's Table 3; DrQ's is 1e-3)")
+    a("--init-temperature", type=float, metavar="ALPHA", help="initial temperature alpha (default 0.1, the paper's)")
     a("--batch-size", type=int, help=f"batch size (default {d.batch_size})")
     a("--capacity", type=int, help=f"replay capacity in transitions (default {d.capacity:,}; capped at the run's "
                                    "agent steps)")
@@ -135,7 +138,7 @@ def set_compile_cache(choice: str | None) -> str | None:
     return path
 
 
-LEARNER_FLAGS = {"loss_form", "freeze_conv", "conv_dtype"}
+LEARNER_FLAGS = {"loss_form", "freeze_conv", "conv_dtype", "alpha_lr", "init_temperature"}
 PRESET_FLAGS = {"agent", "ablation"}
 SESSION_FLAGS = {"resume", "progress", "stop_after", "seeds", "env_workers", "shard_seeds", "seed_update",
                  "compile_cache"}

@@ -162,6 +162,21 @@ def test_cli_errors(tmp_path, capsys):
         run.main(["--loss-form", "nope"])
 
 
+def test_temperature_flags_reach_the_learner():
+    """--alpha-lr / --init-temperature override the paper's 1e-4 / 0.1, with or without an --agent preset; a
+    non-positive value is a clear error (the cheetah_run runs of results/README.md session 21 use --alpha-lr)."""
+    parse = lambda *argv: run.config_from_args(vars(run.build_parser().parse_args(list(argv))))  # noqa: E731
+    d = parse("--task", "cheetah_run").learner
+    assert (d.alpha_lr, d.init_temperature) == (1e-4, 0.1)
+    c = parse("--task", "cheetah_run", "--alpha-lr", "1e-3").learner
+    assert (c.alpha_lr, c.init_temperature, c.agent) == (1e-3, 0.1, "ambs")
+    c = parse("--agent", "drq", "--alpha-lr", "2e-4", "--init-temperature", "0.05").learner
+    assert (c.alpha_lr, c.init_temperature, c.agent, c.representation) == (2e-4, 0.05, "drq", "none")
+    with pytest.raises(ValueError, match="alpha_lr=0.0 must be > 0"):
+        parse("--alpha-lr", "0").learner.validate()
+    assert run.main(["--task", "synthetic", "--init-temperature", "-1"]) == 2
+
+
 def test_compile_cache_flag(tmp_path, capsys):
     """--compile-cache DIR points JAX's persistent cache there (default: $JAX_COMPILATION_CACHE_DIR); 'off' turns it
     off; a path that cannot be a directory is a clear error naming the fix. The config changes run in a child
@@ -193,7 +208,7 @@ def test_cli_help_documents_flags(capsys):
         run.main(["--help"])
     out = capsys.readouterr().out
     for flag in ("--task", "--seed", "--env-steps", "--loss-form", "--conv-dtype", "--batch-size", "--capacity",
-                 "--log-dir", "--eval-every", "--resume", "--compile-cache"):
+                 "--log-dir", "--eval-every", "--resume", "--compile-cache", "--alpha-lr", "--init-temperature"):
         assert flag in out
 
 
