@@ -21,6 +21,7 @@ import dataclasses
 import json
 import math
 import signal
+import sys
 import time
 from datetime import datetime
 from functools import partial
@@ -388,6 +389,9 @@ def _remove_empty_dirs(d: Path, stop_at: Path) -> None:
         d = d.parent
 
 
+_NOTED: set = set()  # config.json files whose ignored field was already reported (host-side, once a process)
+
+
 def load_run_config(run_dir) -> RunConfig:
     run_dir = Path(run_dir)
     path = run_dir / "config.json"
@@ -403,9 +407,18 @@ def load_run_config(run_dir) -> RunConfig:
         raise ResumeError(f"cannot resume from {run_dir}: it was written by ambs_jax {version}, this is "
                           f"{ambs_jax.__version__}")
     try:
-        return run_config_from_dict(saved["run"])
+        cfg = run_config_from_dict(saved["run"])
     except (TypeError, ValueError, KeyError) as e:
         raise ResumeError(f"cannot resume from {run_dir}: its config does not fit this version: {e}") from e
+    if cfg.episode_agent_steps is not None and not cfg.task.startswith("synthetic"):
+        # runs made before RunConfig.validate refused it: on a dm-control task the field was never used
+        if str(path) not in _NOTED:
+            _NOTED.add(str(path))
+            print(f"[run] note: {path} sets episode_agent_steps={cfg.episode_agent_steps}, which {cfg.task} never "
+                  "used (dm-control episodes are 1,000 simulator steps); reading it as unset", file=sys.stderr,
+                  flush=True)
+        cfg = dataclasses.replace(cfg, episode_agent_steps=None)
+    return cfg
 
 
 def check_resume_config(saved: RunConfig, requested: RunConfig, allowed=("env_steps",)) -> None:

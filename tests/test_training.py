@@ -162,6 +162,24 @@ def test_cli_errors(tmp_path, capsys):
         run.main(["--loss-form", "nope"])
 
 
+def test_resume_reads_an_old_dmc_episode_length_as_unset(tmp_path, capsys):
+    """Runs made before --episode-agent-steps became an error on dm-control tasks may have the (then ignored) field
+    in config.json: a resume reads it as unset, says so once, and the config then validates."""
+    import json
+
+    import ambs_jax
+    from ambs_jax.config import RunConfig, to_dict
+
+    old = RunConfig(task="cheetah_run", episode_agent_steps=50)
+    (tmp_path / "config.json").write_text(json.dumps({"ambs_jax_version": ambs_jax.__version__, "run": to_dict(old)}))
+    cfg = training.load_run_config(tmp_path)
+    assert cfg.episode_agent_steps is None and cfg.task == "cheetah_run"
+    cfg.validate()
+    training.load_run_config(tmp_path)
+    err = capsys.readouterr().err
+    assert err.count("episode_agent_steps=50") == 1 and "reading it as unset" in err
+
+
 def test_temperature_flags_reach_the_learner():
     """--alpha-lr / --init-temperature override the paper's 1e-4 / 0.1, with or without an --agent preset; a
     non-positive value is a clear error (the cheetah_run runs of results/README.md session 21 use --alpha-lr)."""
