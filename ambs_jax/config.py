@@ -256,6 +256,11 @@ class RunConfig:
     paper's update-to-data ratio; fewer trades sample efficiency for speed)"""
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
+    @property
+    def episode_length_ignored(self) -> bool:
+        """episode_agent_steps is set but the task is not synthetic (dm-control episodes have their own length)."""
+        return self.episode_agent_steps is not None and not self.task.startswith("synthetic")
+
     def validate(self) -> "RunConfig":
         positive = ("env_steps", "batch_size", "capacity", "eval_episodes")
         for name in positive:
@@ -270,7 +275,7 @@ class RunConfig:
             raise ValueError(f"background={self.background!r} must be one of none, video, davis")
         if self.env_backend not in ENV_BACKENDS:
             raise ValueError(f"env_backend={self.env_backend!r} must be one of {', '.join(ENV_BACKENDS)}")
-        if self.episode_agent_steps is not None and not self.task.startswith("synthetic"):
+        if self.episode_length_ignored:
             raise ValueError(f"episode_agent_steps={self.episode_agent_steps} sets the synthetic task's episode "
                              f"length; {self.task}'s episodes are dm-control's 1,000 simulator steps: drop "
                              "--episode-agent-steps or use --task synthetic")

@@ -410,7 +410,7 @@ def load_run_config(run_dir) -> RunConfig:
         cfg = run_config_from_dict(saved["run"])
     except (TypeError, ValueError, KeyError) as e:
         raise ResumeError(f"cannot resume from {run_dir}: its config does not fit this version: {e}") from e
-    if cfg.episode_agent_steps is not None and not cfg.task.startswith("synthetic"):
+    if cfg.episode_length_ignored:
         # runs made before RunConfig.validate refused it: on a dm-control task the field was never used
         if str(path) not in _NOTED:
             _NOTED.add(str(path))

@@ -459,9 +459,13 @@ class MJXEnv:
 
         ts = (jnp.asarray(self.taskdef.task_state_of(physics.model.ptr), jnp.float32) if self.taskdef.task_state_of
               else jnp.zeros((0,), jnp.float32))
-        m = self.world_model(ts)
-        d = mjx.put_data(self.mj_model, physics.data.ptr)
-        return EnvState(data=_kinematics(m, d), t=jnp.int32(0), task_state=ts)
+        return self.state_of_data(mjx.put_data(self.mj_model, physics.data.ptr), ts)
+
+    def state_of_data(self, d, task_state) -> EnvState:
+        """The EnvState of MJX data `d` (e.g. `mjx.put_data` of a dm-control physics) with its task state: the
+        position / velocity stages computed, t = 0. Jittable and vmappable (`from_dm_control` is its host-side
+        front end)."""
+        return EnvState(data=_kinematics(self.world_model(task_state), d), t=jnp.int32(0), task_state=task_state)
 
     def world_model(self, task_state):
         """The MJX model of one world: the shared model with its task state written in (reacher's target)."""

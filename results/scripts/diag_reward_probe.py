@@ -67,10 +67,8 @@ def collect(episodes: int, seed: int = 0, repeat: int = 4, steps: int = 250, chu
     renderer = MJXRenderer(env, chunk, render_config("cheetah_run"))
 
     @jax.jit
-    def render(datas):  # what MJXEnv.from_dm_control does (cheetah has no task state), for `chunk` states at once
-        d = jax.vmap(lambda x: mjx_env._kinematics(env.model, x))(datas)
-        return renderer(mjx_env.EnvState(data=d, t=jnp.zeros((chunk,), jnp.int32),
-                                         task_state=jnp.zeros((chunk, 0), jnp.float32)))
+    def render(datas):  # MJXEnv.from_dm_control for `chunk` states at once (cheetah has no task state)
+        return renderer(jax.vmap(env.state_of_data)(datas, jnp.zeros((chunk, 0), jnp.float32)))
 
     for i in range(0, len(states), chunk):
         part = states[i:i + chunk]
