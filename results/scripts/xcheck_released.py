@@ -142,11 +142,13 @@ state = state0.replace(
 nets = state.nets
 
 # batch: smooth-ish random images (a low-res random field upsampled + noise) so the crop matters
-lo = rng.integers(0, 256, (B, 12, 12, C)).astype(np.float64)
-img = np.kron(lo, np.ones((1, 7, 7, 1))) + rng.normal(0, 20, (B, H, W, C))
-obs_np = np.clip(img, 0, 255).astype(np.uint8)
-lo2 = rng.integers(0, 256, (B, 12, 12, C)).astype(np.float64)
-nxt_np = np.clip(np.kron(lo2, np.ones((1, 7, 7, 1))) + rng.normal(0, 20, (B, H, W, C)), 0, 255).astype(np.uint8)
+def smooth_images():
+    coarse = rng.integers(0, 256, (B, 12, 12, C)).astype(np.float64)
+    return np.clip(np.kron(coarse, np.ones((1, 7, 7, 1))) + rng.normal(0, 20, (B, H, W, C)), 0, 255).astype(np.uint8)
+
+
+obs_np = smooth_images()
+nxt_np = smooth_images()
 act_np = rng.uniform(-1, 1, (B, A)).astype(np.float32)
 rew_np = rng.uniform(0, 4, (B,)).astype(np.float32)  # cheetah: [0, 1] per step x action repeat 4
 batch = learner.Batch(obs=jnp.asarray(obs_np), action=jnp.asarray(act_np), reward=jnp.asarray(rew_np),
@@ -456,9 +458,7 @@ def ours_piecewise(st, dr):
     (closs, c_aux), g = jax.value_and_grad(losses.critic_loss, has_aux=True)(cp, nets, cfg, obs_views,
                                                                                batch.action, target)
     out["critic_loss"], out["critic_grads"], out["critic_gnorm"] = closs, g, gnorm(g)
-    q = nets.critic.apply(st.critic["q"], losses.critic_input(losses.encode(nets, st.encoder,
-                                                                             v1)[1], st.encoder["eta"], cfg)[0],
-                          batch.action)
+    q = nets.critic.apply(st.critic["q"], losses.critic_input(h, st.encoder["eta"], cfg)[0], batch.action)
     out["q_v1"] = q
     upd, _ = learner.critic_optimizer(cfg).update(g, st.critic_opt, cp)
     cp = optax.apply_updates(cp, upd)
