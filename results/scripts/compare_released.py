@@ -1,0 +1,124 @@
+"""The authors' released code (scripts/gpu_released.sh) beside one of our runs of the same task and settings.
+
+Reads the released runs' ``eval.log`` / ``train.log`` (JSON lines; ``step`` counts agent steps) and ``args.json``
+(its action repeat), and our run's per-seed ``eval.csv`` / ``train.csv``; writes one PNG (evaluation return, α and
+the critic loss against env steps, one line per seed) and a JSON of the evaluations and of α at matching env steps.
+Only quantities both define the same way are drawn: its ``actor_entropy`` is the pre-tanh Gaussian's entropy, ours
+is -log π of the squashed action, so entropy is left out.
+
+usage: PYTHONPATH=. python results/scripts/compare_released.py --released DIR [DIR ...] --ours RUN_DIR \
+           --out PREFIX [--title TEXT]
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+
+def _jsonl(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def load_released(run_dir: Path) -> dict:
+    args = json.loads((run_dir / "args.json").read_text())
+    repeat = int(args["action_repeat"])
+    ev = _jsonl(run_dir / "eval.log")
+    tr = _jsonl(run_dir / "train.log")
+    return {
+        "label": f"released seed {args['seed']}",
+        "eval": [(int(r["step"]) * repeat, float(r["episode_reward"])) for r in ev],
+        # train.log rows are per-episode means, logged at the first step of the next episode
+        "alpha": [(int(r["step"]) * repeat, float(r["alpha_value"])) for r in tr if "alpha_value" in r],
+        "critic_loss": [(int(r["step"]) * repeat, float(r["critic_loss"])) for r in tr if "critic_loss" in r],
+    }
+
+
+def _csv_rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def _series(rows, column):
+    return [(int(float(r["env_step"])), float(r[column])) for r in rows if r.get(column) not in (None, "")]
+
+
+def load_ours(seed_dir: Path) -> dict:
+    tr = _csv_rows(seed_dir / "train.csv")
+    ev = _csv_rows(seed_dir / "eval.csv")
+    return {
+        "label": f"ours {seed_dir.name}",
+        "eval": _series(ev, "eval_return_mean"),
+        "alpha": _series(tr, "alpha"),
+        "critic_loss": _series(tr, "critic_loss"),
+    }
+
+
+def value_at(series, env_step):
+    """The last value logged at or before ``env_step`` (None if none)."""
+    before = [v for s, v in series if s <= env_step]
+    return before[-1] if before else None
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--released", nargs="+", required=True, type=Path)
+    p.add_argument("--ours", required=True, type=Path, help="our run directory (seed*/ inside, or one seed's files)")
+    p.add_argument("--out", required=True, type=Path, help="output prefix: PREFIX.png and PREFIX.json")
+    p.add_argument("--title", default="")
+    a = p.parse_args(argv)
+
+    released = [load_released(d) for d in a.released]
+    seed_dirs = sorted(a.ours.glob("seed*")) or [a.ours]
+    ours = [load_ours(d) for d in seed_dirs]
+    horizon = max((s for r in released for s, _ in r["eval"] + r["alpha"]), default=0)
+
+    import matplotlib  # noqa: PLC0415
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    panels = [("eval", "evaluation return (5 episodes)"), ("alpha", "α (temperature)"),
+              ("critic_loss", "critic loss (episode mean)")]
+    for ax, (key, ylabel) in zip(axes, panels):
+        for i, r in enumerate(released):
+            xs, ys = zip(*r[key]) if r[key] else ((), ())
+            ax.plot(xs, ys, color=f"C3", alpha=0.5 + 0.5 * i / max(1, len(released) - 1), lw=1.6,
+                    marker="o" if key == "eval" else ".", ms=4, label=r["label"])
+        for i, r in enumerate(ours):
+            pts = [(s, v) for s, v in r[key] if s <= max(horizon, 1) * 1.25]
+            xs, ys = zip(*pts) if pts else ((), ())
+            ax.plot(xs, ys, color="C0", alpha=0.5 + 0.5 * i / max(1, len(ours) - 1), lw=1.2, ls="--",
+                    marker="s" if key == "eval" else ".", ms=4, label=r["label"])
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        if key == "critic_loss":
+            ax.set_yscale("log")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(a.title or "released PyTorch code (red, solid) vs ambs_jax (blue, dashed)")
+    fig.tight_layout()
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(a.out.with_suffix(".png"), dpi=110)
+
+    checkpoints = sorted({s for r in released for s, _ in r["eval"]})
+    summary = {
+        "released_dirs": [str(d) for d in a.released],
+        "ours_dir": str(a.ours),
+        "eval": {str(s): {"released": [value_at(r["eval"], s) for r in released],
+                          "ours": [value_at(r["eval"], s) for r in ours]} for s in checkpoints},
+        "alpha": {str(s): {"released": [value_at(r["alpha"], s) for r in released],
+                           "ours": [value_at(r["alpha"], s) for r in ours]}
+                  for s in range(5000, int(horizon) + 1, 5000)},
+        "released_last_env_step": [max((s for s, _ in r["alpha"]), default=0) for r in released],
+    }
+    a.out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+    print(json.dumps(summary["eval"]), "\n", json.dumps(summary["alpha"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
