@@ -3,7 +3,7 @@
 With the policy's entropy above its target (-|A|) the α loss's gradient with respect to log α, α·(H - target), stays
 positive, so every Adam step is close to its largest, lr, whatever the gradient's size. The actor (and α) update
 every 2nd agent step, and all 1,000 catch-up updates at agent step 1,000 update it (SPEC §4). This replays that
-schedule with optax's own Adam (β1, β2 and ε as the run's config) on a gradient taken from the logged entropy, and
+schedule with optax's own Adam (β1 and β2 from the run's config, ε optax's default, as the learner's) on a gradient taken from the logged entropy, and
 prints the simulated α beside the logged one at every 10K env steps. If they agree, α's path was set by the
 learning rate alone, and the step at which α reaches a given value can be read off without a run.
 
@@ -34,7 +34,7 @@ def simulate(cfg: dict, entropy: float, agent_steps: int):
     st = opt.init(log_a)
     target = -float(cfg["action_dim"])
     learn_from = int(cfg["seed_steps"])  # agent steps (one world per seed), as the released init_steps
-    catchup = int(cfg.get("catchup_updates") or cfg["seed_steps"])
+    catchup = int(cfg["seed_steps"] if cfg.get("catchup_updates") is None else cfg["catchup_updates"])
     every = int(cfg.get("actor_update_every", 2))
 
     @jax.jit
@@ -63,6 +63,7 @@ def main(argv=None) -> int:
         seed_dir = sorted(run.glob("seed*"))[0] if list(run.glob("seed*")) else run
         run_cfg = json.loads((seed_dir / "config.json").read_text())["run"]
         rows = list(csv.DictReader((seed_dir / "train.csv").open()))
+        # env steps per agent step: the action repeat (one world per seed, as every run this reads)
         repeat = int(float(rows[0]["env_step"])) // int(float(rows[0]["agent_step"]))
         logged = [(int(float(r["agent_step"])), float(r["alpha"]), float(r["entropy"])) for r in rows if r["alpha"]]
         entropy = sum(h for _, _, h in logged[:5]) / min(5, len(logged))
