@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     for ax, (key, ylabel) in zip(axes, panels):
         for i, r in enumerate(released):
             xs, ys = zip(*r[key]) if r[key] else ((), ())
-            ax.plot(xs, ys, color=f"C3", alpha=0.5 + 0.5 * i / max(1, len(released) - 1), lw=1.6,
+            ax.plot(xs, ys, color="C3", alpha=0.5 + 0.5 * i / max(1, len(released) - 1), lw=1.6,
                     marker="o" if key == "eval" else ".", ms=4, label=r["label"])
         for i, r in enumerate(ours):
             pts = [(s, v) for s, v in r[key] if s <= max(horizon, 1) * 1.25]
