@@ -15,8 +15,8 @@ export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name --format=csv,noheader; date -u
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site_ref .ref/wheels/*.whl || exit 1
 export PYTHONPATH=/tmp/site_ref:$PWD/.ref/stubs:${PYTHONPATH:-}
-out=$OUT
-rm -rf /tmp/ambs_ref /tmp/ambs_run_* && cp -r .ref/ambs /tmp/ambs_ref && cd /tmp/ambs_ref || exit 1
+out=$OUT  # the work dirs live under $OUT, so a call cut short still returns the logs written so far
+rm -rf /tmp/ambs_ref && cp -r .ref/ambs /tmp/ambs_ref && cd /tmp/ambs_ref || exit 1
 n=$(echo $seeds | wc -w); threads=$(( $(nproc) / n )); [ "$threads" -lt 1 ] && threads=1
 for seed in $seeds; do
   OMP_NUM_THREADS=$threads timeout -s TERM "$lim" python3 train.py --domain_name "$domain" --task_name "$task" \
@@ -25,14 +25,15 @@ for seed in $seeds; do
     --transition_model_type probabilistic --action_repeat "$repeat" --critic_tau 0.01 --encoder_tau 0.05 \
     --hidden_dim 1024 --encoder_feature_dim 100 --total_frames 1000 --num_layers 4 --num_filters 32 --batch_size 128 \
     --encoder_lr 5e-4 --decoder_lr 5e-4 --actor_lr 5e-4 --critic_lr 5e-4 --alpha_lr 1e-4 --alpha_beta 0.5 \
-    --init_temperature 0.1 --num_eval_episodes 5 --eval_freq 10 --work_dir /tmp/ambs_run_$seed --adaptive_ratio \
-    --sep_rew_dyn --sep_rew_ratio 0.5 --deep_metric --seed "$seed" > /tmp/ambs_run_$seed.out 2>&1 &
+    --init_temperature 0.1 --num_eval_episodes 5 --eval_freq 10 --work_dir "$out/released_${domain}_${task}_seed${seed}" --adaptive_ratio \
+    --sep_rew_dyn --sep_rew_ratio 0.5 --deep_metric --seed "$seed" \
+    > "$out/released_${domain}_${task}_seed${seed}.out" 2>&1 &
 done
 wait
 for seed in $seeds; do
-  d="$out/released_${domain}_${task}_seed${seed}"; mkdir -p "$d"
-  grep -E "^\| (eval|train)|rror|Traceback" /tmp/ambs_run_$seed.out | tail -12 | sed "s/^/[seed $seed] /"
-  cp /tmp/ambs_run_$seed/*.log /tmp/ambs_run_$seed/args.json "$d/" 2>/dev/null
-  grep -E "rror|Traceback" -A3 /tmp/ambs_run_$seed.out > "$d/errors.txt" 2>/dev/null || rm -f "$d/errors.txt"
+  d="$out/released_${domain}_${task}_seed${seed}"
+  # its copy of its own agent source (code/) must not come back into this repository; the rest are empty dirs
+  rm -rf "$d/code" "$d/model" "$d/buffer" "$d/video"
+  grep -E "^\| (eval|train)|rror|Traceback" "$d.out" | tail -12 | sed "s/^/[seed $seed] /"
   echo "[seed $seed] eval.log:"; cat "$d/eval.log" 2>/dev/null
 done
