@@ -661,7 +661,7 @@ if not bad:
 # ---------------------------------------------------------------------------------------------------------
 # 6. every gradient leaf of step 0 (norms), to locate any difference in the global norms
 # ---------------------------------------------------------------------------------------------------------
-def _ref_leaf(prefix_q, named):
+def _ref_leaf(named):
     def m(ks, named=named):
         import re
         g = lambda n: t2n(named[n]) if n in named else None  # noqa: E731
@@ -695,7 +695,7 @@ def _ref_leaf(prefix_q, named):
 
 def _leafcmp(title, tree, named):
     print(title)
-    m = _ref_leaf(None, named)
+    m = _ref_leaf(named)
     for path, o in jax.tree_util.tree_leaves_with_path(tree):
         ks = jax.tree_util.keystr(path)
         r = m(ks)
@@ -705,8 +705,7 @@ def _leafcmp(title, tree, named):
             continue
         print(f"    {ks:62s} |ours|={np.linalg.norm(o):.6g} |ref|={np.linalg.norm(r):.6g} "
               f"maxabs={np.abs(o - r).max():.3e}")
-    print("    ref params with a gradient:", len(named), "; ref-only names:",
-          [n for n in named if not any(True for _ in [0])][:0])
+    print("    ref params with a gradient:", len(named))
 
 
 print("\n--- 6. per-leaf gradients at update 1 (pre-clip) ---")
@@ -735,11 +734,10 @@ for _o in (ag.critic_optimizer, ag.encoder_optimizer, ag.decoder_optimizer, ag.a
 dr0 = our_draws(state)
 cap0 = run_released(dr0, step=0)
 ref1 = read_back(ag)
-m = _ref_leaf(None, None)
 
 
 def to_tree(template, named):
-    mm = _ref_leaf(None, named)
+    mm = _ref_leaf(named)
     return jax.tree_util.tree_map_with_path(lambda p, x: jnp.asarray(mm(jax.tree_util.keystr(p)), jnp.float32),
                                             template)
 
