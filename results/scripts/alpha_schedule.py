@@ -12,14 +12,16 @@ usage: PYTHONPATH=. python results/scripts/alpha_schedule.py RUN_DIR [RUN_DIR ..
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
+
+from ambs_jax.logging import read_csv
 
 
 ACTION_DIM = {"cartpole_swingup": 1, "finger_spin": 2, "cheetah_run": 6, "walker_walk": 6, "reacher_easy": 2,
@@ -62,10 +64,12 @@ def main(argv=None) -> int:
     for run in a.runs:
         seed_dir = sorted(run.glob("seed*"))[0] if list(run.glob("seed*")) else run
         run_cfg = json.loads((seed_dir / "config.json").read_text())["run"]
-        rows = list(csv.DictReader((seed_dir / "train.csv").open()))
+        cols = read_csv(seed_dir / "train.csv")
         # env steps per agent step: the action repeat (one world per seed, as every run this reads)
-        repeat = int(float(rows[0]["env_step"])) // int(float(rows[0]["agent_step"]))
-        logged = [(int(float(r["agent_step"])), float(r["alpha"]), float(r["entropy"])) for r in rows if r["alpha"]]
+        repeat = int(cols["env_step"][0]) // int(cols["agent_step"][0])
+        keep = np.isfinite(cols["alpha"])
+        logged = [(int(t), float(al), float(h))
+                  for t, al, h in zip(cols["agent_step"][keep], cols["alpha"][keep], cols["entropy"][keep])]
         entropy = sum(h for _, _, h in logged[:5]) / min(5, len(logged))
         cfg = {**run_cfg["learner"], "action_dim": ACTION_DIM[run_cfg["task"]], "seed_steps": run_cfg["seed_steps"],
                "catchup_updates": run_cfg["catchup_updates"]}

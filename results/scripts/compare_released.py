@@ -12,7 +12,6 @@ usage: PYTHONPATH=. python results/scripts/compare_released.py --released DIR [D
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 from pathlib import Path
 
@@ -37,23 +36,18 @@ def load_released(run_dir: Path) -> dict:
     }
 
 
-def _csv_rows(path: Path) -> list[dict]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
-
-
-def _series(rows, column):
-    return [(int(float(r["env_step"])), float(r[column])) for r in rows if r.get(column) not in (None, "")]
-
-
 def load_ours(seed_dir: Path) -> dict:
-    tr = _csv_rows(seed_dir / "train.csv")
-    ev = _csv_rows(seed_dir / "eval.csv")
+    from experiments.plot import _curves  # noqa: PLC0415  (env_step against a column, blank cells dropped)
+
+    def series(csv_name, column):
+        (x, y), = _curves([seed_dir], csv_name, column)
+        return [(int(s), float(v)) for s, v in zip(x, y)]
+
     return {
         "label": f"ours {seed_dir.name}",
-        "eval": _series(ev, "eval_return_mean"),
-        "alpha": _series(tr, "alpha"),
-        "critic_loss": _series(tr, "critic_loss"),
+        "eval": series("eval.csv", "eval_return_mean"),
+        "alpha": series("train.csv", "alpha"),
+        "critic_loss": series("train.csv", "critic_loss"),
     }
 
 
