@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # The authors' released PyTorch code itself on the GPU machine, as a reference for issue 8's question (does AMBS with
 # the paper's settings learn cheetah_run early?). Its run script's arguments (= the paper's Table 3, = our defaults),
-# clean background (no --img_source), one seed. It has no resume, so a run is one call: AGENT_STEPS agent steps
-# (cheetah: 10,000 = 40K env steps, ~9 min at its ~54 ms an update). Evaluation every 10 episodes (10K env steps),
+# clean background (no --img_source), the seeds SEEDS (below). It has no resume, so a run is one call: up to AGENT_STEPS
+# agent steps (cheetah: 10,000 = 40K env steps, ~9 min for one seed at its ~54 ms an update; three seeds side by side
+# should reach ~25K in that time, not yet measured). Evaluation every 10 episodes (10K env steps),
 # 5 episodes, as ours; eval.log is written as it goes, so a run cut by LIMIT_S keeps the evaluations it made.
 # Needs .ref/ (scripts/pack_released.sh) and the dm-control preamble; carry [".whl", ".gl", ".ref"]. Dry-run on the
-# CPU box (session 22, 520 agent steps at batch 8, with a cv2 stub since the GPU machine has OpenCV): trains, evaluates.
+# CPU box (session 22, 520 agent steps at batch 8, with a cv2 stub since the GPU machine has OpenCV; session 23, two
+# seeds side by side): trains, evaluates.
 # SEEDS: one seed, or several ("1 2 3"): several run as parallel processes on the one GPU (each its own work dir,
 # nproc / SEEDS CPU threads each; the released update is launch-bound, so they share the card), each with the same LIMIT_S.
 # usage: bash results/scripts/gpu_released.sh [AGENT_STEPS] [LIMIT_S] [TASK_DOMAIN] [TASK_NAME] [ACTION_REPEAT] [SEEDS]
