@@ -20,6 +20,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from ambs_jax import learner  # noqa: E402
+from ambs_jax.checkpoint import Checkpointer  # noqa: E402
 from ambs_jax.config import LearnerConfig  # noqa: E402
 
 
@@ -38,6 +39,20 @@ def synthetic_batch(batch_size=8, obs_shape=(84, 84, 9), action_dim=6, seed=0) -
         reward=jax.numpy.asarray(rng.uniform(0, 2, (batch_size,)).astype(np.float32)),
         next_obs=jax.numpy.asarray(rng.integers(0, 256, (batch_size,) + obs_shape, dtype=np.uint8)),
     )
+
+
+def state_template(cfg: LearnerConfig, obs_shape=(84, 84, 9), action_dim=6) -> learner.TrainState:
+    """A TrainState of the right structure to restore a checkpoint into (its values are overwritten)."""
+    return learner.create(cfg, obs_shape, action_dim, jax.random.PRNGKey(0))
+
+
+def restore_latest(run_dir, state_like, replay_like=None):
+    """(latest step, state, loop dict, replay or None) of a run directory's latest checkpoint."""
+    ck = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    try:
+        return (ck.latest_step(), *ck.restore(state_like, replay_like))
+    finally:
+        ck.close()
 
 
 @pytest.fixture

@@ -26,11 +26,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ambs_jax import learner, replay, training
-from ambs_jax.checkpoint import Checkpointer
+from ambs_jax import replay, training
 from ambs_jax.config import RunConfig
 from ambs_jax.envs.synthetic import SyntheticEnv
-from tests.conftest import tiny_config
+from tests.conftest import restore_latest, state_template, tiny_config
 
 # one xdist worker runs this module: its runs share in-process compilations (pyproject: --dist loadgroup)
 pytestmark = pytest.mark.xdist_group("loop_replay")
@@ -95,15 +94,10 @@ def restore_replay(run_dir, stride: int = 1):
     """(replay buffer, loop dict) of the run's latest checkpoint."""
     cap = json.loads((run_dir / "config.json").read_text())["replay_capacity"]
     cfg = training.load_run_config(run_dir)
-    state_like = jax.eval_shape(lambda: learner.create(cfg.learner, FRAME[:2] + (3 * K,), ACTION_DIM,
-                                                       jax.random.PRNGKey(0)))
+    state_like = jax.eval_shape(lambda: state_template(cfg.learner, FRAME[:2] + (3 * K,), ACTION_DIM))
     buf_like = jax.eval_shape(lambda: replay.init(cap, FRAME, ACTION_DIM, EP, frame_stack=K, stride=stride,
                                                   check_memory=False))
-    ck = Checkpointer(run_dir / "checkpoints")
-    try:
-        _, loop, buf = ck.restore(state_like, buf_like)
-    finally:
-        ck.close()
+    _, _, loop, buf = restore_latest(run_dir, state_like, buf_like)
     assert buf is not None, f"{run_dir}: the final checkpoint holds no replay"
     return buf, loop
 

@@ -8,13 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ambs_jax import learner, training
-from ambs_jax.checkpoint import Checkpointer
+from ambs_jax import training
 from ambs_jax.config import RunConfig
 from ambs_jax.envs.pool import InProcessPool, ProcessPool
 from ambs_jax.logging import read_csv
 from experiments import run
-from tests.conftest import tiny_config
+from tests.conftest import restore_latest, state_template, tiny_config
 
 # one xdist worker runs this module: its tests share the module-scoped runs (pyproject: --dist loadgroup)
 pytestmark = pytest.mark.xdist_group("multiseed")
@@ -31,10 +30,8 @@ def cfg_for(tmp_path, **kw):
 
 
 def restore(d, cfg):
-    ck = Checkpointer(d / "checkpoints")
-    state, loop, _ = ck.restore(learner.create(cfg.learner, (84, 84, 9), 6, jax.random.PRNGKey(0)))
-    ck.close()
-    return state, loop
+    """(state, loop dict) of the run's latest checkpoint."""
+    return restore_latest(d, state_template(cfg.learner))[1:3]
 
 
 def assert_same_run(a, b, rtol=2e-3):

@@ -26,13 +26,13 @@ import numpy as np
 import pytest
 
 import ambs_jax
-from ambs_jax import learner, training
+from ambs_jax import training
 from ambs_jax import checkpoint as checkpoint_mod
 from ambs_jax.checkpoint import CheckpointError, Checkpointer
 from ambs_jax.config import RunConfig, to_dict
 from ambs_jax.logging import read_csv
 from experiments import run
-from tests.conftest import tiny_config
+from tests.conftest import restore_latest, state_template, tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
 LOSSES = ("critic_loss", "actor_loss", "representation_loss", "model_loss")
@@ -65,14 +65,8 @@ def csv_env_steps(path: Path) -> list[int]:
 
 
 def restore_final(run_dir: Path, cfg: RunConfig):
-    template = learner.create(cfg.learner, (84, 84, 9), 6, jax.random.PRNGKey(0))
-    ck = Checkpointer(run_dir / "checkpoints")
-    try:
-        latest = ck.latest_step()
-        state, loop, _ = ck.restore(template)
-    finally:
-        ck.close()
-    return latest, state, loop
+    """(latest step, state, loop dict) of the run's latest checkpoint."""
+    return restore_latest(run_dir, state_template(cfg.learner))[:3]
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -229,9 +223,7 @@ def test_signal_on_an_episodes_last_step_keeps_that_episode(tmp_path, monkeypatc
     cfg = tiny(tmp_path, env_steps=120, checkpoint_every=0)
     d = training.train(cfg, progress=False, quiet=True)
     assert csv_env_steps(d / "train.csv") == [40, 80]  # the episode ending at the signal is in the log
-    ck = Checkpointer(d / "checkpoints")
-    _, loop, _ = ck.restore(learner.create(cfg.learner, (84, 84, 9), 6, jax.random.PRNGKey(0)))
-    ck.close()
+    _, _, loop = restore_final(d, cfg)
     assert loop["agent_step"] == 40 and loop["episode"] == 2 and not loop["mid_episode"]
     monkeypatch.setattr(training, "make_envs", real)
     training.train(cfg, resume=d, progress=False, quiet=True)
