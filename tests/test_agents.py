@@ -8,7 +8,7 @@ import pytest
 from ambs_jax import learner, losses, training
 from ambs_jax.config import ABLATIONS, AGENTS, RunConfig, agent_config
 from tests import np_ref
-from tests.conftest import synthetic_batch
+from tests.conftest import restore_latest, state_template, synthetic_batch
 
 OBS, A = (84, 84, 9), 6
 TINY = dict(num_filters=8, hidden_dim=32, model_hidden_dim=32, meta_hidden_dim=16)
@@ -133,12 +133,8 @@ def test_transfer_loads_the_trunk_of_another_run(tmp_path):
     dst_cfg = src_cfg.replace(run_name="dst", init_encoder=str(src),
                               learner=agent_config("ambs", freeze_conv=True, **TINY))
     dst = training.train(dst_cfg, progress=False, quiet=True)
-    from ambs_jax.checkpoint import Checkpointer
 
     def trunk(d, cfg):
-        ck = Checkpointer(d / "checkpoints")
-        st, _, _ = ck.restore(learner.create(cfg.learner, OBS, A, jax.random.PRNGKey(0)))
-        ck.close()
-        return host(st.encoder["trunk"])
+        return host(restore_latest(d, state_template(cfg.learner, OBS, A))[1].encoder["trunk"])
 
     assert same(trunk(dst, dst_cfg), trunk(src, src_cfg))  # loaded, then provably unchanged by training

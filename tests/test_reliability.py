@@ -389,7 +389,6 @@ def test_signal_during_the_catch_up_is_honoured_and_resume_finishes_it(tmp_path,
     import signal as _signal
 
     from ambs_jax import training as T
-    from ambs_jax.checkpoint import Checkpointer
     from ambs_jax.config import LearnerConfig, RunConfig
 
     stops = []
@@ -418,11 +417,6 @@ def test_signal_during_the_catch_up_is_honoured_and_resume_finishes_it(tmp_path,
     assert calls["n"] <= 60 + T.CATCHUP_POLL  # stopped well before the 200 catch-up updates
     monkeypatch.setattr(T, "train_step", orig_step)
     T.train(cfg, resume=d, progress=False, quiet=True)
-    ck = Checkpointer(d / "checkpoints")
-    from ambs_jax import learner as L
-    import jax
-
-    state, loop, _ = ck.restore(L.create(lc, (84, 84, 9), 6, jax.random.PRNGKey(0)))
-    ck.close()
+    _, state, _ = restore_final(d, cfg)
     # uninterrupted: 200 catch-up updates at agent step 20, then one per agent step 21..59
     assert int(state.step) == 200 + (60 - 21)

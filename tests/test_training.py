@@ -10,7 +10,7 @@ from ambs_jax.checkpoint import Checkpointer
 from ambs_jax.config import RunConfig
 from ambs_jax.logging import read_csv
 from experiments import plot, run
-from tests.conftest import tiny_config
+from tests.conftest import restore_latest, state_template, tiny_config
 
 # one xdist worker runs this module: its tests share the module-scoped runs (pyproject: --dist loadgroup)
 pytestmark = pytest.mark.xdist_group("training")
@@ -57,9 +57,7 @@ def test_run_writes_everything(finished_run):
 def test_parameters_changed_and_checkpoint_restores(finished_run):
     cfg, d = finished_run
     fresh = learner.create(cfg.learner, (84, 84, 9), 6, jax.random.split(jax.random.PRNGKey(0))[0])
-    ck = Checkpointer(d / "checkpoints")
-    state, loop, _ = ck.restore(fresh)
-    ck.close()
+    _, state, loop, _ = restore_latest(d, fresh)
     assert int(state.step) == (120 - 40) + 40 - 1  # catch-up (40) at step 40, then one per agent step 41..119
     assert loop["agent_step"] == 120
     moved = [not np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(state.encoder),
@@ -114,11 +112,8 @@ def test_several_worlds_per_seed(tmp_path):
     assert timing["worlds_per_seed"] == 2 and timing["env_steps"] == 160 and timing["steady_state"]["episodes"] == 1
     capacity = json.loads((d / "config.json").read_text())["replay_capacity"]
     assert capacity == 40 * 2 + 1  # the run's transitions (both worlds) + 1
-    fresh = learner.create(cfg.learner, (84, 84, 9), 6, jax.random.PRNGKey(0))
     abstract = jax.eval_shape(lambda: replay.init(capacity, (84, 84, 3), 6, 20, stride=2, check_memory=False))
-    ck = Checkpointer(d / "checkpoints")
-    state, loop, buf = ck.restore(fresh, abstract)
-    ck.close()
+    _, state, loop, buf = restore_latest(d, state_template(cfg.learner), abstract)
     assert int(state.step) == 5 + 2 * 29 and loop["agent_step"] == 40
     assert int(buf.count) == 80 and int(buf.episodes) == 2 * 3 and buf.stride == 2  # 2 episodes + the next reset
     # the two worlds are different environments (own seeds): their streams differ
