@@ -3,7 +3,8 @@
 # on the GPU machine (scripts/gpu_released.sh). Nothing of it is committed: .ref/ is in .gitignore.
 #   .ref/ambs/     the released code (git archive of the mirror's HEAD)
 #   .ref/wheels/   Python 3.12 wheels it needs that the GPU machine lacks: gym 0.25.2 (built here, pure Python) and its
-#                  cloudpickle / gym_notices, kornia 0.9.2 + kornia_rs (its random crop)
+#                  cloudpickle / gym_notices, kornia 0.9.2 + kornia_rs (its random crop), termcolor (its logger; the
+#                  GPU image lacks it, as session 25's first call found)
 #   .ref/stubs/    a sitecustomize that restores numpy's removed aliases (np.int, np.float, np.bool8, used by its
 #                  dmc2gym and by gym 0.25) and stands in for torch.utils.tensorboard (imported, used only with
 #                  --save_tb), and empty torchvision / skimage modules (imported, used only for TensorBoard image
@@ -16,7 +17,7 @@ git --git-dir="$git_dir" archive HEAD | tar x -C .ref/ambs
 git --git-dir="$git_dir" rev-parse HEAD > .ref/ambs/COMMIT
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --platform manylinux_2_28_x86_64 \
   --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d .ref/wheels kornia==0.9.2 kornia_rs==0.2.0 \
-  cloudpickle gym_notices
+  cloudpickle gym_notices termcolor
 python3 -m pip wheel -q --no-deps -w .ref/wheels gym==0.25.2
 cat > .ref/stubs/sitecustomize.py <<'PY'
 import sys
