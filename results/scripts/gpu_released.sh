@@ -5,7 +5,8 @@
 # agent steps (cheetah: 10,000 = 40K env steps, ~9 min for one seed at its ~54 ms an update; three seeds side by side
 # should reach ~25K in that time, not yet measured). Evaluation every 10 episodes (10K env steps),
 # 5 episodes, as ours; eval.log is written as it goes, so a run cut by LIMIT_S keeps the evaluations it made.
-# Needs .ref/ (scripts/pack_released.sh) and the dm-control preamble; carry [".whl", ".gl", ".ref"]. Dry-run on the
+# Needs .ref/ (scripts/pack_released.sh) and the dm-control preamble; carry [".whl", ".gl", ".ref"]. Before spending a
+# call, scripts/check_released_deps.py checks here that every package it imports is on the GPU machine. Dry-run on the
 # CPU box (session 22, 520 agent steps at batch 8, with a cv2 stub since the GPU machine has OpenCV; session 23, two
 # seeds side by side): trains, evaluates.
 # SEEDS: one seed, or several ("1 2 3"): several run as parallel processes on the one GPU (each its own work dir,
