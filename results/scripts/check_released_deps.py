@@ -7,7 +7,8 @@ a module it lacks is judged by its distribution's name and replaced by an empty 
 imported top-level module to its distribution and checks it against what the GPU machine will have: its image's
 package list (the "Packages:" line of the device library's KINDS.md), the wheels carried in .whl/ and .ref/wheels/,
 and the stubs. Session 25's first call on a GPU died in 10 s on `termcolor`, which the dry-run venv had and the image
-lacks; this finds such a gap here, for free.
+lacks; this finds such a gap here, for free. It sees import-time imports only: one inside a function that the run
+reaches later (train.py's `from scipy.io import savemat` at the end, in the image) is not checked.
 
 usage (the venv of scripts/xcheck_released.py, with the carried wheels in it; ~2 s):
     python3 -m venv --system-site-packages /tmp/xvenv && /tmp/xvenv/bin/pip install torch==2.13.0+cpu .ref/wheels/*.whl
@@ -79,9 +80,7 @@ def main():
     own = {p.stem for p in (ref / "ambs").iterdir()}
     dists = md.packages_distributions()
     for name in sorted({m.split(".")[0] for m in sys.modules}):
-        if name in sys.stdlib_module_names or name in own or name in stubs or name in INTERNAL or name.startswith("_"):
-            continue
-        if name in seen:
+        if name in sys.stdlib_module_names or name in own | stubs | INTERNAL | seen or name.startswith("_"):
             continue
         owners = {norm(d) for d in dists.get(name, [])}
         seen.add(name)
