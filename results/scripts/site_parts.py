@@ -24,6 +24,9 @@ def read_base(part: str, dest: str | None) -> int:
                     tar.extract(member, dest, filter="fully_trusted")
                 n += 1
     except (EOFError, tarfile.ReadError) as e:
+        if n == 0:
+            print(f"{part} does not start an xz tar stream ({e}): give the first part, .wx1/part0", file=sys.stderr)
+            return 1
         print(f"{part} ends after {n} members, before warp's ({e}): the dm-control site is incomplete; "
               "repack with a larger first part (results/scripts/pack_site.sh)", file=sys.stderr)
         return 1
