@@ -178,6 +178,7 @@ def main(argv=None) -> int:
     from ambs_jax.checkpoint import CheckpointError
     from ambs_jax.envs import GLBackendError, UnknownTaskError
     from ambs_jax.envs.backgrounds import BackgroundSourceError
+    from ambs_jax.envs.mjx_render import WarpUnavailableError
 
     try:
         seeds = ns.get("seeds")
@@ -200,7 +201,7 @@ def main(argv=None) -> int:
                        shard_seeds=tri[ns.get("shard_seeds", "auto")], seed_update=ns.get("seed_update", "unroll"))
     except (UnknownTaskError, GLBackendError, training.ResumeError, training.DivergenceError, ValueError,
             MemoryError, FileExistsError, CheckpointError,
-            BackgroundSourceError) as e:
+            BackgroundSourceError, WarpUnavailableError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

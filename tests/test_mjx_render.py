@@ -97,6 +97,32 @@ def test_texture_filter_smooths_only_a_copy():
     assert render_config("reacher_easy").specular is False and render_config("cheetah_run").specular is True
 
 
+def test_a_mismatched_mujoco_and_mjx_are_refused_clearly(monkeypatch, capsys, tmp_path):
+    from ambs_jax.envs import mjx_render
+
+    ok = [("4.1.0", "4.1.0"), ("4.1.2", "4.1.0"), ("4.0.1", "3.17.0"), ("3.17.0", "3.17.0"), ("4.2.0.dev1", "4.2.0")]
+    assert [mjx_render.version_pair_error(a, b) for a, b in ok] == [None] * len(ok)
+    assert mjx_render.version_pair_error("weird", "4.1.0") is None  # unreadable: MJX decides
+    # mujoco 4.2.0 with mujoco-mjx 4.1.0 is what pip gave while mjx 4.2.0[warp] pinned a warp-lang PyPI lacked
+    msg = mjx_render.version_pair_error("4.2.0", "4.1.0")
+    assert "mujoco 4.2.0 and mujoco-mjx 4.1.0 do not match" in msg and "pip install 'mujoco==4.1.0'" in msg
+    assert mjx_render.version_pair_error("4.1.0", "3.17.0") and mjx_render.version_pair_error("4.0.1", "4.1.0")
+    mjx_render.require_warp()  # the installed pair
+    monkeypatch.setattr(mjx_render, "_installed_versions", lambda: ("4.2.0", "4.1.0"))
+    with pytest.raises(ImportError, match="do not match"):
+        mjx_render.require_warp()
+    assert "do not match" in mjx_render.warp_error()  # what experiments/bench_env.py prints
+    with pytest.raises(mjx_render.WarpUnavailableError, match="do not match"):  # before MJX's put_model fails
+        mjx_env.MJXEnv("cartpole_swingup", physics="warp")
+    from experiments import run
+
+    log_dir = tmp_path / "runs"
+    assert run.main(["--task", "cartpole_swingup", "--env-backend", "mjx", "--log-dir", str(log_dir)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: mujoco 4.2.0 and mujoco-mjx 4.1.0 do not match") and "Traceback" not in err
+    assert not log_dir.exists() or not any(p.is_file() for p in log_dir.rglob("*"))  # refused before writing
+
+
 def test_mjx_training_run_writes_everything(tmp_path):
     """`--env-backend mjx`: one 1,000-env-step cartpole episode on CPU (action repeat 25 = 40 agent steps, to keep
     it short) with the tiny learner: logs, evaluation, gif, checkpoint, updates with finite losses; the pool's

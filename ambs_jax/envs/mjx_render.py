@@ -30,6 +30,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+
+class WarpUnavailableError(ImportError):
+    """The mjx backend's Warp renderer / physics cannot run here: warp-lang is missing, or mujoco and mujoco-mjx
+    come from different releases. The message says what to install."""
+
+
 WARP_HINT = ("the mjx backend renders with MJX's Warp ray tracer, which needs the warp-lang package: "
              "pip install 'ambs_jax[mjx]' (or pip install 'mujoco-mjx[warp]')")
 
@@ -54,11 +60,49 @@ def render_config(task: str, **overrides) -> RenderConfig:
     return RenderConfig(**{**TASK_RENDER.get(task, {}), **given})
 
 
+# mujoco-mjx 3.17 came before mujoco 4.0 (no mjx 4.0 exists) and steps / renders with it; every other pair must
+# share the major.minor release
+_MJX_PAIRS = {(3, 17): {(3, 17), (4, 0)}}
+
+
+def _release(version: str) -> tuple[int, int]:
+    major, minor = version.split(".")[:2]
+    return int(major), int(minor)
+
+
+def version_pair_error(mujoco_version: str, mjx_version: str) -> str | None:
+    """None when mujoco-mjx `mjx_version` can read MuJoCo `mujoco_version`'s model, else what to install.
+
+    MJX's Warp code reads MuJoCo's model fields directly; with a mujoco from another release it fails deep
+    inside `put_model` (mujoco 4.2.0 with mujoco-mjx 4.1.0: no attribute 'nefm0dof')."""
+    try:
+        have, mjx = _release(mujoco_version), _release(mjx_version)
+    except ValueError:
+        return None  # a version string this cannot read (a source build): let MJX itself decide
+    if have in _MJX_PAIRS.get(mjx, {mjx}):
+        return None
+    return (f"mujoco {mujoco_version} and mujoco-mjx {mjx_version} do not match: MJX's Warp renderer and physics "
+            "read the model of the MuJoCo release they were made with; install the pair together, e.g. "
+            f"pip install 'mujoco=={mjx_version}' (or pip install -e '.[mjx]' in a fresh environment, whose "
+            "bounds pick a matching pair)")
+
+
+def _installed_versions() -> tuple[str, str] | None:
+    from importlib import metadata
+
+    try:
+        return metadata.version("mujoco"), metadata.version("mujoco-mjx")
+    except metadata.PackageNotFoundError:
+        return None  # not installed from wheels: nothing to compare
+
+
 def require_warp():
     try:
         import warp
     except ImportError as e:
-        raise ImportError(WARP_HINT) from e
+        raise WarpUnavailableError(WARP_HINT) from e
+    if (versions := _installed_versions()) and (mismatch := version_pair_error(*versions)):
+        raise WarpUnavailableError(mismatch)
     # no start-up banner or per-kernel build lines in the run's output (warp >= 1.10: log_level; before: quiet)
     if hasattr(warp, "LOG_WARNING"):
         warp.config.log_level = max(getattr(warp.config, "log_level", 0), warp.LOG_WARNING)
