@@ -1,0 +1,63 @@
+"""The mjx env alone with MuJoCo Warp's physics (the default on a GPU) at 1,024 / 4,096 / 8,192 worlds for the six
+tasks (issue 11's table), gathered from the bench_env JSONs of sessions 18, 19, 20 and 56. Every number is an H100's
+but three 1,024-world ones (cheetah, walker, finger: session 19's H200), drawn hatched. Writes the PNG and a JSON
+that names each number's file and card.
+usage: python results/scripts/plot_mjx_worlds.py [OUT_PREFIX (default results/env_mjx_worlds)]"""
+import json
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+RES = Path(__file__).resolve().parents[1]
+SOURCES = ["raw/h100_20261216/env_mjx_warp.json", "raw/h200_20261216_s19/env_mjx_warp_1024.json",
+           "raw/h100_20261216_s20/env_mjx_warp_8192.json", "raw/h100_20261221_s56/env_mjx_warp_8192.json",
+           "raw/h100_20261221_s56/env_mjx_warp_1024.json"]
+TASKS = ["cartpole_swingup", "finger_spin", "cheetah_run", "walker_walk", "reacher_easy", "ball_in_cup_catch"]
+WORLDS = [1024, 4096, 8192]
+
+table = {}  # (task, worlds) -> record
+for src in SOURCES:
+    d = json.loads((RES / src).read_text())
+    for m in d["mjx"]:
+        if m["worlds"] in WORLDS and m.get("physics") == "warp":
+            key = (m["task"], m["worlds"])
+            assert key not in table, f"{key} measured twice: {table[key]['file']} and {src}"
+            table[key] = {"task": m["task"], "worlds": m["worlds"], "agent_steps_per_s": m["agent_steps_per_s"],
+                          "ms_per_call": m["ms_per_call"], "card": d["device_kind"], "date": d["date"][:10],
+                          "file": "results/" + src}
+missing = [(t, w) for t in TASKS for w in WORLDS if (t, w) not in table]
+assert not missing, f"not measured: {missing}"
+
+fig, ax = plt.subplots(figsize=(11, 4.6))
+width = 0.27
+for j, w in enumerate(WORLDS):
+    for i, t in enumerate(TASKS):
+        r = table[(t, w)]
+        v = r["agent_steps_per_s"] / 1e3
+        h200 = "H200" in r["card"]
+        ax.bar(i + (j - 1) * width, v, width, color=f"C{j}", hatch="//" if h200 else None, edgecolor="white",
+               label=f"{w:,} worlds" if i == 0 else None)
+        ax.text(i + (j - 1) * width, v + 1.5, f"{v:.0f}", ha="center", fontsize=8)
+ax.bar(0, 0, 0, color="grey", hatch="//", edgecolor="white", label="measured on an H200 (the rest: H100)")
+ax.set_xticks(range(len(TASKS)), ["\n".join(t.rsplit("_", 1)) for t in TASKS], fontsize=9)
+ax.set_ylabel("thousand agent steps / s")
+ax.set_ylim(0, 1.12 * max(r["agent_steps_per_s"] for r in table.values()) / 1e3)
+ax.legend(fontsize=9, loc="upper right")
+ax.set_title("mjx env alone, MuJoCo Warp physics + 84x84 ray-traced frame (3x3 rays, shadows) + frame stack; "
+             "median of 3 windows\n(experiments.bench_env; 2026-12-16 and 2026-12-21; jax 0.11.2, mujoco 4.0.1, "
+             "mujoco-mjx 3.17.0, warp-lang 1.18.0)", fontsize=10)
+fig.tight_layout()
+prefix = Path(sys.argv[1]) if len(sys.argv) > 1 else RES / "env_mjx_worlds"
+fig.savefig(prefix.with_suffix(".png"), dpi=110)
+rows = [table[(t, w)] for t in TASKS for w in WORLDS]
+summary = {"what": __doc__.split("\nusage")[0], "rows": rows}
+prefix.with_suffix(".json").write_text(json.dumps(summary, indent=2) + "\n")
+print("wrote", prefix.with_suffix(".png"), "and", prefix.with_suffix(".json"))
+for t in TASKS:
+    cells = (f"{w:>5}: {table[(t, w)]['agent_steps_per_s']:>9,.0f} ({table[(t, w)]['card'].split()[1]})"
+             for w in WORLDS)
+    print(f"{t:18s}", "  ".join(cells))
