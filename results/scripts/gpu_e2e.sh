@@ -12,11 +12,9 @@ for b in ${3:-mjx dmc}; do
   timeout -s TERM "$lim" python -m experiments.run --task cheetah_run --seeds "$seeds" --env-backend $b \
     --env-steps 8000 --seed-steps 250 --eval-every 0 --eval-episodes 1 --checkpoint-every 0 --no-save-replay \
     --no-video --log-dir /tmp/runs --run-name $name --no-progress 2>&1 | grep -v absl | tail -4
-  mkdir -p "$OUT/$name"
   if [ "$seeds" = 1 ]; then dirs=/tmp/runs/$name; else dirs=$(ls -d /tmp/runs/$name/seed*); fi
-  for d in $dirs; do
-    k=$(basename $d); cp $d/train.csv "$OUT/$name/${k}_train.csv" 2>/dev/null; cp $d/timing.json "$OUT/$name/${k}_timing.json" 2>/dev/null
-  done
+  # one tarball a backend: a call brings back at most 8 files, and 10 seeds have 20 (session 56 got 4 seeds' files)
+  [ -d "/tmp/runs/$name" ] && (cd /tmp/runs && tar czf "$OUT/$name.tgz" --exclude=checkpoints --exclude=tb --exclude=videos "$name")
   python - "$(echo $dirs | cut -d' ' -f1)/timing.json" "$b" <<'PY'
 import json, sys
 from pathlib import Path
