@@ -10,7 +10,7 @@ seeds=${1:-10}; lim=${2:-270}
 for b in ${3:-mjx dmc}; do
   name=e2e${seeds}_$b
   # TERM at the limit (the run checkpoints and writes timing.json); KILL 15 s later if a compile still holds it,
-  # so the call ends within its limit (~35 s more than LIMIT_S: the site set-up and the tarball)
+  # so a call ends within LIMIT_S + ~50 s (those 15 s, then ~35 s for the site set-up and the tarball)
   timeout -s TERM -k 15 "$lim" python -m experiments.run --task cheetah_run --seeds "$seeds" --env-backend $b \
     --env-steps 8000 --seed-steps 250 --eval-every 0 --eval-episodes 1 --checkpoint-every 0 --no-save-replay \
     --no-video --log-dir /tmp/runs --run-name $name --no-progress 2>&1 | grep -v absl | tail -4
