@@ -13,10 +13,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 RES = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(RES.parent))
+from ambs_jax.envs.dmc import PAPER_TASKS as TASKS  # noqa: E402
+
 SOURCES = ["raw/h100_20261216/env_mjx_warp.json", "raw/h200_20261216_s19/env_mjx_warp_1024.json",
            "raw/h100_20261216_s20/env_mjx_warp_8192.json", "raw/h100_20261221_s56/env_mjx_warp_8192.json",
            "raw/h100_20261221_s56/env_mjx_warp_1024.json"]
-TASKS = ["cartpole_swingup", "finger_spin", "cheetah_run", "walker_walk", "reacher_easy", "ball_in_cup_catch"]
 WORLDS = [1024, 4096, 8192]
 
 table = {}  # (task, worlds) -> record
