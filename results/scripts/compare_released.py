@@ -1,10 +1,11 @@
 """The authors' released code (scripts/gpu_released.sh) beside one of our runs of the same task and settings.
 
 Reads the released runs' ``eval.log`` / ``train.log`` (JSON lines; ``step`` counts agent steps) and ``args.json``
-(its action repeat), and our run's per-seed ``eval.csv`` / ``train.csv``; writes one PNG (evaluation return, α and
-the critic loss against env steps, one line per seed) and a JSON of the evaluations and of α at matching env steps.
-Only quantities both define the same way are drawn: its ``actor_entropy`` is the pre-tanh Gaussian's entropy, ours
-is -log π of the squashed action, so entropy is left out.
+(its action repeat; where those did not come back from the device, its console output ``DIR.out`` beside DIR:
+evaluations, critic loss, no α), and our run's per-seed ``eval.csv`` / ``train.csv``; writes one PNG (evaluation
+return, α and the critic loss against env steps, one line per seed) and a JSON of the evaluations and of α at
+matching env steps. Only quantities both define the same way are drawn: its ``actor_entropy`` is the pre-tanh
+Gaussian's entropy, ours is -log π of the squashed action, so entropy is left out.
 
 usage: PYTHONPATH=. python results/scripts/compare_released.py --released DIR [DIR ...] --ours RUN_DIR \
            --out PREFIX [--title TEXT]
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 
@@ -22,17 +24,57 @@ def _jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+def _mean_by_step(rows: list[tuple[int, float]]) -> list[tuple[int, float]]:
+    """eval.log has one row per evaluation episode: their mean at each step, as our eval.csv's eval_return_mean."""
+    by_step: dict[int, list[float]] = {}
+    for s, v in rows:
+        by_step.setdefault(s, []).append(v)
+    return [(s, sum(v) / len(v)) for s, v in sorted(by_step.items())]
+
+
+def _from_stdout(out: Path) -> dict:
+    """What its console output holds when the log files did not come back from the device (a call returns at most
+    8 files): the argument Namespace (seed, action repeat), `| eval | S: .. | ER: ..` and the train rows' CLOSS.
+    Its console has no α."""
+    text = out.read_text(errors="replace")
+    ns = re.search(r"Namespace\((.*)\)", text)
+    args = dict(re.findall(r"(\w+)=([^,]+)", ns.group(1))) if ns else {}
+    ev = [(int(s), float(v)) for s, v in re.findall(r"^\| eval\s+\| S: (\d+) \| ER: ([-\d.e]+)", text, re.M)]
+    closs = [(int(s), float(v)) for s, v in
+             re.findall(r"^\| train \| E: \d+ \| S: (\d+) \|.*\| CLOSS: ([-\d.e]+)", text, re.M)]
+    return {"seed": args.get("seed", "?"), "action_repeat": int(args.get("action_repeat", 0)), "eval": ev,
+            "critic_loss": closs}
+
+
 def load_released(run_dir: Path) -> dict:
+    out = run_dir.with_name(run_dir.name + ".out")
+    if not (run_dir / "args.json").exists():
+        if not out.exists():
+            raise SystemExit(f"{run_dir}: neither args.json nor the console output {out.name} is there")
+        con = _from_stdout(out)
+        repeat = con["action_repeat"]
+        return {
+            "label": f"released seed {con['seed']} (console)",
+            "eval": _mean_by_step([(s * repeat, v) for s, v in con["eval"]]),
+            "alpha": [],
+            # console train rows carry the step at the episode's end; train.log's come at the next one's first
+            "critic_loss": [(s * repeat, v) for s, v in con["critic_loss"] if v != 0.0],
+        }
     args = json.loads((run_dir / "args.json").read_text())
     repeat = int(args["action_repeat"])
     ev = _jsonl(run_dir / "eval.log")
+    if not ev and out.exists():  # eval.log did not come back: the console holds the same evaluations
+        ev = [{"step": s, "episode_reward": v} for s, v in _from_stdout(out)["eval"]]
     tr = _jsonl(run_dir / "train.log")
+    closs = [(int(r["step"]) * repeat, float(r["critic_loss"])) for r in tr if "critic_loss" in r]
+    if not tr and out.exists():  # train.log did not come back: the console's rows carry the critic loss, not α
+        closs = [(s * repeat, v) for s, v in _from_stdout(out)["critic_loss"] if v != 0.0]
     return {
         "label": f"released seed {args['seed']}",
-        "eval": [(int(r["step"]) * repeat, float(r["episode_reward"])) for r in ev],
+        "eval": _mean_by_step([(int(r["step"]) * repeat, float(r["episode_reward"])) for r in ev]),
         # train.log rows are per-episode means, logged at the first step of the next episode
         "alpha": [(int(r["step"]) * repeat, float(r["alpha_value"])) for r in tr if "alpha_value" in r],
-        "critic_loss": [(int(r["step"]) * repeat, float(r["critic_loss"])) for r in tr if "critic_loss" in r],
+        "critic_loss": closs,
     }
 
 
@@ -107,7 +149,8 @@ def main(argv=None) -> int:
         "alpha": {str(s): {"released": [value_at(r["alpha"], s) for r in released],
                            "ours": [value_at(r["alpha"], s) for r in ours]}
                   for s in range(5000, int(horizon) + 1, 5000)},
-        "released_last_env_step": [max((s for s, _ in r["alpha"]), default=0) for r in released],
+        "released_last_env_step": [max((s for s, _ in r["eval"] + r["alpha"] + r["critic_loss"]), default=0)
+                                   for r in released],
     }
     a.out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
     print(json.dumps(summary["eval"]), "\n", json.dumps(summary["alpha"]))
