@@ -40,3 +40,7 @@ for seed in $seeds; do
   grep -E "^\| (eval|train)|rror|Traceback" "$d.out" | tail -12 | sed "s/^/[seed $seed] /"
   echo "[seed $seed] eval.log:"; cat "$d/eval.log" 2>/dev/null
 done
+# a call brings back at most 8 files (session 57: three seeds' 12 came back as 8): the work dirs go back as one tarball
+# beside the three .out files; a call cut before this line still returns the files written so far
+(cd "$out" && tar czf "released_${domain}_${task}.tgz" released_${domain}_${task}_seed*/ && \
+  rm -rf released_${domain}_${task}_seed*/) && ls -la "$out"
