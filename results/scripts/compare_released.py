@@ -48,33 +48,27 @@ def _from_stdout(out: Path) -> dict:
 
 def load_released(run_dir: Path) -> dict:
     out = run_dir.with_name(run_dir.name + ".out")
-    if not (run_dir / "args.json").exists():
-        if not out.exists():
-            raise SystemExit(f"{run_dir}: neither args.json nor the console output {out.name} is there")
-        con = _from_stdout(out)
-        repeat = con["action_repeat"]
-        return {
-            "label": f"released seed {con['seed']} (console)",
-            "eval": _mean_by_step([(s * repeat, v) for s, v in con["eval"]]),
-            "alpha": [],
-            # console train rows carry the step at the episode's end; train.log's come at the next one's first
-            "critic_loss": [(s * repeat, v) for s, v in con["critic_loss"] if v != 0.0],
-        }
-    args = json.loads((run_dir / "args.json").read_text())
-    repeat = int(args["action_repeat"])
-    ev = _jsonl(run_dir / "eval.log")
-    if not ev and out.exists():  # eval.log did not come back: the console holds the same evaluations
-        ev = [{"step": s, "episode_reward": v} for s, v in _from_stdout(out)["eval"]]
+    con = _from_stdout(out) if out.exists() else None
+    if (run_dir / "args.json").exists():
+        args = json.loads((run_dir / "args.json").read_text())
+        seed, repeat, label = args["seed"], int(args["action_repeat"]), f"released seed {args['seed']}"
+    elif con:
+        seed, repeat, label = con["seed"], con["action_repeat"], f"released seed {con['seed']} (console)"
+    else:
+        raise SystemExit(f"{run_dir}: neither args.json nor the console output {out.name} is there")
+    ev = [(int(r["step"]), float(r["episode_reward"])) for r in _jsonl(run_dir / "eval.log")]
+    if not ev and con:  # eval.log did not come back: the console holds the same evaluations
+        ev = con["eval"]
+    # train.log rows are per-episode means, logged at the first step of the next episode (the console's step too)
     tr = _jsonl(run_dir / "train.log")
-    closs = [(int(r["step"]) * repeat, float(r["critic_loss"])) for r in tr if "critic_loss" in r]
-    if not tr and out.exists():  # train.log did not come back: the console's rows carry the critic loss, not α
-        closs = [(s * repeat, v) for s, v in _from_stdout(out)["critic_loss"] if v != 0.0]
+    closs = [(int(r["step"]), float(r["critic_loss"])) for r in tr if "critic_loss" in r]
+    if not tr and con:  # train.log did not come back: the console's rows carry the critic loss, not α
+        closs = [(s, v) for s, v in con["critic_loss"] if v != 0.0]  # 0.0: seed-phase rows, no update yet
     return {
-        "label": f"released seed {args['seed']}",
-        "eval": _mean_by_step([(int(r["step"]) * repeat, float(r["episode_reward"])) for r in ev]),
-        # train.log rows are per-episode means, logged at the first step of the next episode
+        "label": label,
+        "eval": _mean_by_step([(s * repeat, v) for s, v in ev]),
         "alpha": [(int(r["step"]) * repeat, float(r["alpha_value"])) for r in tr if "alpha_value" in r],
-        "critic_loss": closs,
+        "critic_loss": [(s * repeat, v) for s, v in closs],
     }
 
 
