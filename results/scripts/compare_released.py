@@ -32,23 +32,24 @@ def _mean_by_step(rows: list[tuple[int, float]]) -> list[tuple[int, float]]:
     return [(s, sum(v) / len(v)) for s, v in sorted(by_step.items())]
 
 
-def _from_stdout(out: Path) -> dict:
-    """What its console output holds when the log files did not come back from the device (a call returns at most
-    8 files): the argument Namespace (seed, action repeat), `| eval | S: .. | ER: ..` and the train rows' CLOSS.
-    Its console has no α."""
+def read_console(out: Path) -> dict:
+    """What its console output holds, for when the log files did not come back from the device (a call returns at
+    most 8 files) and for its episode timings (scripts/plot_e2e.py): the argument Namespace (seed, action repeat),
+    `| eval | S: .. | ER: ..` rows and the `| train | E: .. | S: .. | D: .. s | ... | CLOSS: ..` rows (episode,
+    agent step, seconds, critic loss). Its console has no α."""
     text = out.read_text(errors="replace")
     ns = re.search(r"Namespace\((.*)\)", text)
     args = dict(re.findall(r"(\w+)=([^,]+)", ns.group(1))) if ns else {}
     ev = [(int(s), float(v)) for s, v in re.findall(r"^\| eval\s+\| S: (\d+) \| ER: ([-\d.e]+)", text, re.M)]
-    closs = [(int(s), float(v)) for s, v in
-             re.findall(r"^\| train \| E: \d+ \| S: (\d+) \|.*\| CLOSS: ([-\d.e]+)", text, re.M)]
+    train = [(int(e), int(s), float(d), float(c)) for e, s, d, c in
+             re.findall(r"^\| train \| E: (\d+) \| S: (\d+) \| D: ([\d.]+) s \|.*\| CLOSS: ([-\d.e]+)", text, re.M)]
     return {"seed": args.get("seed", "?"), "action_repeat": int(args.get("action_repeat", 0)), "eval": ev,
-            "critic_loss": closs}
+            "train": train}
 
 
 def load_released(run_dir: Path) -> dict:
     out = run_dir.with_name(run_dir.name + ".out")
-    con = _from_stdout(out) if out.exists() else None
+    con = read_console(out) if out.exists() else None
     if (run_dir / "args.json").exists():
         args = json.loads((run_dir / "args.json").read_text())
         seed, repeat, label = args["seed"], int(args["action_repeat"]), f"released seed {args['seed']}"
@@ -63,7 +64,7 @@ def load_released(run_dir: Path) -> dict:
     tr = _jsonl(run_dir / "train.log")
     closs = [(int(r["step"]), float(r["critic_loss"])) for r in tr if "critic_loss" in r]
     if not tr and con:  # train.log did not come back: the console's rows carry the critic loss, not α
-        closs = [(s, v) for s, v in con["critic_loss"] if v != 0.0]  # 0.0: seed-phase rows, no update yet
+        closs = [(s, c) for _, s, _, c in con["train"] if c != 0.0]  # 0.0: seed-phase rows, no update yet
     return {
         "label": label,
         "eval": _mean_by_step([(s * repeat, v) for s, v in ev]),

@@ -8,7 +8,6 @@ episode durations from the second learning episode on (the first holds its start
 Writes the PNG and a JSON naming each number's file.
 usage: python results/scripts/plot_e2e.py [OUT_PREFIX (default results/e2e_cheetah_h100)]"""
 import json
-import re
 import statistics
 import sys
 from pathlib import Path
@@ -20,6 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 RES = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from compare_released import read_console  # noqa: E402
 from loop_stats import steady  # noqa: E402  (it puts the project root on sys.path)
 
 from ambs_jax.logging import read_csv  # noqa: E402
@@ -37,15 +37,11 @@ RELEASED = [f"{S57}/released_cheetah_run_seed{s}.out" for s in (1, 2, 3)]
 
 
 def released_steady(paths):
-    """Episodes of the three parallel processes: (episode, seconds) from `| train | E: n | S: .. | D: x s`."""
-    durations = []
-    for p in paths:
-        rows = re.findall(r"^\| train \| E: (\d+) \| S: \d+ \| D: ([\d.]+) s", (RES / p).read_text(), re.M)
-        # E 1-4: the 1,000 random seed steps; E 5: its first updates (start-up); kept: E >= 6
-        durations += [float(d) for e, d in rows if int(e) >= 6]
+    """Median episode time of the parallel processes, from their console's train rows."""
+    # E 1-4: the 1,000 random seed steps; E 5: its first updates (start-up); kept: E >= 6
+    durations = [d for p in paths for e, _, d, _ in read_console(RES / p)["train"] if e >= 6]
     med = statistics.median(durations)
     return {"episodes": len(durations), "median_episode_s": med, "env_frames_per_s": 1000 / med}
-
 
 rows = []
 for label, csv, n, cmd in OURS:
