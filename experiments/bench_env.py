@@ -34,7 +34,7 @@ def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int, render_ov
     if physics_only:  # the same worlds without pixels: what the render costs is the difference
         from ambs_jax.envs.mjx_env import MJXEnv
 
-        env = MJXEnv(task, physics=physics)
+        env = MJXEnv(task, physics=physics, worlds=n)
         vreset, vstep = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
         reset = lambda keys: (vreset(keys), jnp.zeros((), jnp.uint8))  # noqa: E731
 

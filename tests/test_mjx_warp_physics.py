@@ -22,27 +22,35 @@ WARP_TASKS = ["walker_walk", "reacher_easy"]
 
 @pytest.mark.parametrize("task", WARP_TASKS)
 def test_warp_physics_rollout_matches_dm_control(task):
-    env = mjx_env.MJXEnv(task, physics="warp")
+    n = 32  # batched walker worlds below; the Warp call's contact buffer is sized for them
+    env = mjx_env.MJXEnv(task, physics="warp", worlds=n)
     step = jax.jit(env.step)
     state = assert_rollout_matches_dm_control(env, step, HORIZON[task])
     if task == "walker_walk":  # batched worlds, from the rollout's last state: each as it would be alone
-        n = 4
+        # (with the one-world buffer MJX makes by default, 32 walkers overflow Warp's broadphase and worlds 16 and
+        # 31 land 0.22 and 0.34 away in qpos after this one agent step)
         states = jax.tree_util.tree_map(lambda x: jnp.stack([x] * n), state)
         actions = jnp.linspace(-1.0, 1.0, n)[:, None] * jnp.ones((n, env.action_dim))
         batched, rewards, _ = jax.jit(jax.vmap(env.step))(states, actions)
         chex.assert_shape([batched.data.qpos, rewards], [(n, env.mj_model.nq), (n,)])
-        one, r1, _ = step(jax.tree_util.tree_map(lambda x: x[2], states), actions[2])
-        np.testing.assert_allclose(np.asarray(one.data.qpos), np.asarray(batched.data.qpos[2]), atol=1e-6)
-        np.testing.assert_allclose(float(r1), float(rewards[2]), atol=1e-6)
+        for i in (2, n - 1):
+            one, r1, _ = step(jax.tree_util.tree_map(lambda x: x[i], states), actions[i])
+            np.testing.assert_allclose(np.asarray(one.data.qpos), np.asarray(batched.data.qpos[i]), atol=1e-6)
+            np.testing.assert_allclose(float(r1), float(rewards[i]), atol=1e-6)
         assert not np.allclose(np.asarray(batched.data.qpos[0]), np.asarray(batched.data.qpos[3]))
+    with pytest.raises(ValueError, match="worlds must be >= 1"):
+        mjx_env.MJXEnv(task, physics="warp", worlds=0)
 
 
 def test_warp_physics_is_chosen_and_refused_clearly(tmp_path):
     from ambs_jax.config import RunConfig
-    from ambs_jax.envs.mjx_pool import MJXPool
+    from ambs_jax.envs.mjx_pool import MJXPool, programs
 
     cfg = RunConfig(task="cartpole_swingup", env_backend="mjx", mjx_physics="warp", log_dir=str(tmp_path))
-    assert MJXPool([cfg.validate()]).env.physics == "warp"
+    pool = MJXPool([cfg.validate(), cfg.replace(seed=1).validate()])
+    assert pool.env.physics == "warp" and pool.env.worlds == 2  # the training worlds' contact buffer holds both
+    eval_env = programs(cfg.task, cfg.action_repeat, 2 * cfg.eval_episodes, pool.k, pool.render_config, "warp")[0]
+    assert eval_env.worlds == 2 * cfg.eval_episodes  # (cached: the pool's own evaluation programs)
     with pytest.raises(ValueError, match="needs --env-backend mjx"):
         cfg.replace(env_backend="dmc").validate()
     with pytest.raises(ValueError, match="must be one of auto, jax, warp"):

@@ -14,7 +14,9 @@ the rewards (as `ambs_jax.envs.dmc.DMCEnv`); an episode is 1,000 environment ste
 ``MJXEnv(task, physics="warp")`` (``experiments.run --mjx-physics warp``) runs the simulator steps in MuJoCo Warp
 instead, the library the renderer already uses; resets (rare) and the kinematics after a step stay in JAX, so a
 world's state is the same JAX data either way. (Reacher's per-world target lives in the model, which Warp shares
-across worlds; reacher disables contacts, so only its reward and pictures read the target, both in JAX.)
+across worlds; reacher disables contacts, so only its reward and pictures read the target, both in JAX.) The worlds
+of one Warp call share one contact buffer: ``MJXEnv(task, physics="warp", worlds=N)`` sizes it for the N worlds
+the caller vmaps.
 
 Everything is a pure function of an immutable `EnvState`; batch worlds with ``jax.vmap``:
 
@@ -386,14 +388,20 @@ class EnvState(struct.PyTreeNode):
 class MJXEnv:
     """N-world-ready MJX version of a dm-control task (pure `reset` / `step` / `auto_reset`; vmap for N)."""
 
-    def __init__(self, task: str, action_repeat: int | None = None, physics: str = "jax"):
+    def __init__(self, task: str, action_repeat: int | None = None, physics: str = "jax", worlds: int = 1):
+        """`worlds`: the most worlds one call steps together (the size of the caller's vmap). Warp physics only:
+        the worlds of one Warp call share one contact buffer, so it is sized for this many (MJX's default holds
+        one world's contacts; 32 cheetah worlds stepped with it drop contacts and leave the dynamics within 25
+        agent steps). MJX's JAX physics keeps each world's contacts with the world and ignores it."""
         ensure_gl_backend()  # before the first mujoco import (see load_model)
         import mujoco
         from mujoco import mjx
 
         if physics not in MJX_PHYSICS:
             raise ValueError(f"unknown mjx physics {physics!r}; one of {', '.join(MJX_PHYSICS)}")
-        self.task, self.physics = task, physics
+        if int(worlds) < 1:
+            raise ValueError(f"worlds must be >= 1, got {worlds}")
+        self.task, self.physics, self.worlds = task, physics, int(worlds)
         self.mj_model = load_model(task)  # refuses tasks without a definition here
         self.taskdef = TASKS[task]
         self.n_sub_steps = control_sub_steps(task)
@@ -408,7 +416,10 @@ class MJXEnv:
                 raise ValueError(f"{task} keeps per-world state in its model and has contacts, which the Warp "
                                  "physics here steps with one shared model; use --mjx-physics jax")
             self.warp_model = mjx.put_model(self.mj_model, impl="warp")
-            self.warp_template = mjx.make_data(self.mj_model, impl="warp")
+            # contact buffer for `worlds` worlds: MJX's default for one world (the contacts and broadphase pairs
+            # MuJoCo Warp would give it) times the worlds; constraint rows are per world already
+            per_world = int(mjx.make_data(self.mj_model, impl="warp")._impl.naconmax)
+            self.warp_template = mjx.make_data(self.mj_model, impl="warp", naconmax=per_world * self.worlds)
         self.action_repeat = int(action_repeat or ACTION_REPEAT.get(task, DEFAULT_ACTION_REPEAT))
         if self.action_repeat < 1:
             raise ValueError(f"action_repeat must be >= 1, got {action_repeat}")

@@ -45,7 +45,7 @@ def programs(task: str, action_repeat: int | None, n_worlds: int, frame_stack: i
     from ambs_jax.envs import mjx_env
     from ambs_jax.envs.mjx_render import MJXRenderer
 
-    env = mjx_env.MJXEnv(task, action_repeat, physics)
+    env = mjx_env.MJXEnv(task, action_repeat, physics, worlds=n_worlds)
     renderer = MJXRenderer(env, n_worlds, render)
 
     def reset(keys):
