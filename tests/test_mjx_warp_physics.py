@@ -4,6 +4,9 @@ checked: the same random-action rollouts against dm-control as tests/test_mjx_en
 tolerances (Warp's float32 stays closer to MuJoCo than JAX's: 1e-6 to 4e-6 in qpos over these horizons). Reacher's
 target, which dm-control moves in the model every episode, is read only by the reward and the pictures (reacher
 disables contacts), both computed in JAX with the world's own model, so its rollout checks that too."""
+import warnings
+from types import SimpleNamespace
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -38,6 +41,12 @@ def test_warp_physics_rollout_matches_dm_control(task):
             np.testing.assert_allclose(np.asarray(one.data.qpos), np.asarray(batched.data.qpos[i]), atol=1e-6)
             np.testing.assert_allclose(float(r1), float(rewards[i]), atol=1e-6)
         assert not np.allclose(np.asarray(batched.data.qpos[0]), np.asarray(batched.data.qpos[3]))
+        chex.assert_trees_all_equal(batched.overflow, jnp.zeros((n,), jnp.int32))
+        # the same call with the one-world buffer: Warp's broadphase overflow reaches the worlds' states
+        small = mjx_env.MJXEnv(task, physics="warp", worlds=1)
+        flagged = jax.jit(jax.vmap(small.step))(states, actions)[0].overflow
+        chex.assert_shape(flagged, (n,))
+        assert mjx_env.overflow_names(np.bitwise_or.reduce(np.asarray(flagged))) == ["broadphase pairs (naconmax)"]
     with pytest.raises(ValueError, match="worlds must be >= 1"):
         mjx_env.MJXEnv(task, physics="warp", worlds=0)
 
@@ -51,6 +60,13 @@ def test_warp_physics_is_chosen_and_refused_clearly(tmp_path):
     assert pool.env.physics == "warp" and pool.env.worlds == 2  # the training worlds' contact buffer holds both
     eval_env = programs(cfg.task, cfg.action_repeat, 2 * cfg.eval_episodes, pool.k, pool.render_config, "warp")[0]
     assert eval_env.worlds == 2 * cfg.eval_episodes  # (cached: the pool's own evaluation programs)
+    # an episode whose worlds Warp flagged is named once per kind of world, with the buffer it dropped
+    with pytest.warns(RuntimeWarning, match=r"dropped broadphase pairs \(naconmax\) stepping the 3 evaluation"):
+        pool._check_overflow(SimpleNamespace(overflow=np.array([0, 4, 4 | 512])), "evaluation")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pool._check_overflow(SimpleNamespace(overflow=np.array([8])), "evaluation")  # warned already
+        pool._check_overflow(SimpleNamespace(overflow=np.array([0, 512])), "training")  # solver limits only
     with pytest.raises(ValueError, match="needs --env-backend mjx"):
         cfg.replace(env_backend="dmc").validate()
     with pytest.raises(ValueError, match="must be one of auto, jax, warp"):
@@ -60,6 +76,17 @@ def test_warp_physics_is_chosen_and_refused_clearly(tmp_path):
     assert MJXPool([cfg.replace(task="reacher_easy")]).env.physics == "warp"  # its target: reward + pictures only
     with pytest.raises(ValueError, match="unknown mjx physics"):
         mjx_env.MJXEnv("cheetah_run", physics="c")
+
+
+def test_dropped_overflow_bits_are_mujoco_warps():
+    from mujoco.mjx.warp import mujoco_warp as mjwp
+
+    kinds = mjwp.OverflowType
+    dropped = [kinds.NEFC, kinds.NJMAX_NNZ, kinds.BROADPHASE, kinds.NARROWPHASE, kinds.CCD, kinds.HFIELD,
+               kinds.NVMAX, kinds.EPA_HORIZON]
+    assert mjx_env.DROPPED_OVERFLOWS == int(np.bitwise_or.reduce([int(k) for k in dropped]))
+    assert set(mjx_env.OVERFLOW_NAMES) == {int(k) for k in dropped}
+    assert not mjx_env.DROPPED_OVERFLOWS & (int(kinds.ITERATIONS) | int(kinds.LS_ITERATIONS))
 
 
 def test_auto_physics_is_warp_on_a_gpu_only():

@@ -44,6 +44,20 @@ from ambs_jax.config import MJX_PHYSICS
 from ambs_jax.envs.dmc import (ACTION_REPEAT, DEFAULT_ACTION_REPEAT, SUITE_EPISODE_SIM_STEPS, ensure_gl_backend,
                                split_task_name)
 
+# MuJoCo Warp's overflow bits (mujoco_warp.OverflowType) that mean it dropped something: NEFC (1), NJMAX_NNZ (2),
+# BROADPHASE (4), NARROWPHASE (8), CCD (16), HFIELD (32), NVMAX (128), EPA_HORIZON (256); not its solver's iteration
+# limits (512, 1024), which MuJoCo's C solver reaches too, nor sensor-only overflows
+DROPPED_OVERFLOWS = 1 | 2 | 4 | 8 | 16 | 32 | 128 | 256
+OVERFLOW_NAMES = {1: "constraint rows (njmax)", 2: "constraint Jacobian (njmax_nnz)", 4: "broadphase pairs (naconmax)",
+                  8: "contacts (naconmax)", 16: "CCD contacts", 32: "height-field contacts", 128: "island dofs (nvmax)",
+                  256: "EPA horizon"}
+
+
+def overflow_names(bits: int) -> list[str]:
+    """The buffers MuJoCo Warp's overflow bitmask `bits` names (of `DROPPED_OVERFLOWS`)."""
+    return [name for bit, name in OVERFLOW_NAMES.items() if int(bits) & bit]
+
+
 SIGMOIDS = ("gaussian", "hyperbolic", "long_tail", "reciprocal", "cosine", "linear", "quadratic", "tanh_squared")
 
 
@@ -383,6 +397,9 @@ class EnvState(struct.PyTreeNode):
     data: object
     t: jax.Array  # int32: environment (control) steps into the episode
     task_state: jax.Array  # float32 (k,)
+    # int32: MuJoCo Warp's overflow bits that dropped something (contacts, constraint rows) this episode, OR-ed
+    # over its steps (`DROPPED_OVERFLOWS`; always 0 with MJX's JAX physics)
+    overflow: jax.Array
 
 
 class MJXEnv:
@@ -461,7 +478,8 @@ class MJXEnv:
         d = self.taskdef.reset(self, d, k_joints)
         ts = (self.taskdef.sample_task_state(self, k_task) if self.taskdef.sample_task_state
               else jnp.zeros((0,), jnp.float32))
-        return EnvState(data=mjx.forward(self.world_model(ts), d), t=jnp.zeros((), jnp.int32), task_state=ts)
+        return EnvState(data=mjx.forward(self.world_model(ts), d), t=jnp.zeros((), jnp.int32), task_state=ts,
+                        overflow=jnp.zeros((), jnp.int32))
 
     def from_dm_control(self, physics) -> EnvState:
         """The EnvState of a dm-control physics of the same task (its data, and the task state its model holds),
@@ -476,7 +494,8 @@ class MJXEnv:
         """The EnvState of MJX data `d` (e.g. `mjx.put_data` of a dm-control physics) with its task state: the
         position / velocity stages computed, t = 0. Jittable and vmappable (`from_dm_control` is its host-side
         front end)."""
-        return EnvState(data=_kinematics(self.world_model(task_state), d), t=jnp.int32(0), task_state=task_state)
+        return EnvState(data=_kinematics(self.world_model(task_state), d), t=jnp.int32(0), task_state=task_state,
+                        overflow=jnp.int32(0))
 
     def world_model(self, task_state):
         """The MJX model of one world: the shared model with its task state written in (reacher's target)."""
@@ -484,16 +503,25 @@ class MJXEnv:
 
     def control_step(self, d, action, m):
         """One dm-control environment step (legacy physics.step): `n_sub_steps` mj_steps with ctrl = action
-        (walker: 10 of 2.5 ms each; cartpole, cheetah: 1), then the position / velocity stages."""
+        (walker: 10 of 2.5 ms each; cartpole, cheetah: 1), then the position / velocity stages. Returns (data,
+        the dropped-buffer overflow bits of its Warp steps: int32, 0 with JAX physics)."""
         from mujoco import mjx
 
         d = d.replace(ctrl=action.astype(d.ctrl.dtype))
-        sub_step = self._warp_step if self.physics == "warp" else (lambda x: mjx.step(m, x))
-        if self.n_sub_steps == 1:
-            d = sub_step(d)
+        if self.physics == "warp":
+            sub_step = self._warp_step
         else:
-            d = jax.lax.fori_loop(0, self.n_sub_steps, lambda _, x: sub_step(x), d)
-        return _kinematics(m, d)
+            sub_step = lambda x: (mjx.step(m, x), jnp.int32(0))  # noqa: E731
+        if self.n_sub_steps == 1:
+            d, bits = sub_step(d)
+        else:
+            def body(_, carry):
+                x, b = carry
+                x, b_new = sub_step(x)
+                return x, b | b_new
+
+            d, bits = jax.lax.fori_loop(0, self.n_sub_steps, body, (d, jnp.int32(0)))
+        return _kinematics(m, d), bits
 
     def _warp_step(self, d):
         """One mj_step of JAX data `d` in MuJoCo Warp. mj_step reads only the physics state (time, qpos, qvel, act,
@@ -505,7 +533,8 @@ class MJXEnv:
         w = self.warp_template.replace(time=d.time, qpos=d.qpos, qvel=d.qvel, act=d.act,
                                        qacc_warmstart=d.qacc_warmstart, ctrl=d.ctrl)
         w = mjx.step(self.warp_model, w)
-        return d.replace(time=w.time, qpos=w.qpos, qvel=w.qvel, act=w.act, qacc_warmstart=w.qacc_warmstart)
+        bits = jnp.asarray(w._impl.overflow, jnp.int32).reshape(()) & DROPPED_OVERFLOWS
+        return d.replace(time=w.time, qpos=w.qpos, qvel=w.qvel, act=w.act, qacc_warmstart=w.qacc_warmstart), bits
 
     def step(self, state: EnvState, action) -> tuple[EnvState, jax.Array, jax.Array]:
         """One agent step: `action_repeat` environment steps (stopping at the time limit), rewards summed.
@@ -514,16 +543,16 @@ class MJXEnv:
         m = self.world_model(state.task_state)
 
         def body(carry, _):
-            d, t, total = carry
+            d, t, total, overflow = carry
             live = t < self.episode_env_steps
-            d_new = self.control_step(d, action, m)
+            d_new, bits = self.control_step(d, action, m)
             d = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), d_new, d)
             total = total + jnp.where(live, self.taskdef.reward(self, d_new), 0.0)
-            return (d, t + live.astype(jnp.int32), total), None
+            return (d, t + live.astype(jnp.int32), total, overflow | jnp.where(live, bits, 0)), None
 
-        (d, t, reward), _ = jax.lax.scan(body, (state.data, state.t, jnp.zeros((), jnp.float32)), None,
-                                         length=self.action_repeat)
-        return state.replace(data=d, t=t), reward, t >= self.episode_env_steps
+        carry = (state.data, state.t, jnp.zeros((), jnp.float32), state.overflow)
+        (d, t, reward, overflow), _ = jax.lax.scan(body, carry, None, length=self.action_repeat)
+        return state.replace(data=d, t=t, overflow=overflow), reward, t >= self.episode_env_steps
 
     def auto_reset(self, state: EnvState, done, key) -> EnvState:
         """`state` where not done, else a fresh episode drawn with `key`."""

@@ -19,6 +19,7 @@ key, and the keys are the RNG state a checkpoint keeps.
 from __future__ import annotations
 
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -85,6 +86,22 @@ class MJXPool:
         self._train = self._eval = None  # (EnvState batch, frame stacks) / EnvState batch
         self._t = 0  # agent steps since the training worlds' reset
         self._all_live = jnp.ones((self.n * self.w,), bool)  # the training worlds always step
+        self.overflow_warned = {"training": False, "evaluation": False}
+
+    def _check_overflow(self, states, which: str) -> None:
+        """At an episode's end (the host reads the device then anyway): warn, once per kind of world, if MuJoCo
+        Warp dropped contacts or constraint rows in any world this episode (`EnvState.overflow`)."""
+        from ambs_jax.envs.mjx_env import DROPPED_OVERFLOWS, overflow_names
+
+        bits = np.asarray(states.overflow) & DROPPED_OVERFLOWS
+        if self.overflow_warned[which] or not bits.any():
+            return
+        self.overflow_warned[which] = True
+        names = ", ".join(overflow_names(np.bitwise_or.reduce(bits.ravel())))
+        warnings.warn(f"MuJoCo Warp dropped {names} stepping the {bits.size} {which} worlds this episode "
+                      f"({int((bits != 0).sum())} flagged), so their physics was not MuJoCo's. The pool sizes "
+                      "Warp's buffers for its worlds from MJX's one-world defaults, which this model outgrew: "
+                      "run with --mjx-physics jax (warned once)", RuntimeWarning, stacklevel=3)
 
     def _draw(self, which: int, per_seed: int):
         """Fresh reset keys (seeds * per_seed,) for the training (0) or evaluation (1) worlds; the seeds' keys
@@ -121,7 +138,10 @@ class MJXPool:
     def step(self, actions):
         """(obs on the device, rewards (float64) and dones on the host): waits for the step."""
         obs, reward, done = self._step(actions)
-        return obs, np.asarray(reward, np.float64), np.asarray(done)
+        done = np.asarray(done)
+        if done.all():
+            self._check_overflow(self._train[0], "training")
+        return obs, np.asarray(reward, np.float64), done
 
     def step_on_device(self, actions):
         """(obs, rewards (float32), both on the device, and dones on the host, from the step count: every world
@@ -132,6 +152,8 @@ class MJXPool:
         if ends and not np.asarray(done).all():
             raise RuntimeError(f"the mjx worlds' episodes did not end at agent step {self._t} "
                                f"({self.env.episode_agent_steps} expected)")
+        if ends:
+            self._check_overflow(self._train[0], "training")
         return obs, reward, np.full(done.shape, ends)
 
     def eval_reset(self):
@@ -147,8 +169,11 @@ class MJXPool:
                                                          flat(active))
         self._eval = states
         shape = (self.n, self.e)
+        done = np.asarray(done)
+        if done.all():
+            self._check_overflow(states, "evaluation")
         return (stacks.reshape(shape + stacks.shape[1:]), np.asarray(reward, np.float64).reshape(shape),
-                np.asarray(done).reshape(shape))
+                done.reshape(shape))
 
     def get_rng_states(self) -> list:
         return [[np.asarray(jax.random.key_data(k)).tolist() for k in ks] for ks in self.keys]
