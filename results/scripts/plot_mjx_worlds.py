@@ -20,6 +20,10 @@ SOURCES = ["raw/h100_20261216/env_mjx_warp.json", "raw/h200_20261216_s19/env_mjx
            "raw/h100_20261216_s20/env_mjx_warp_8192.json", "raw/h100_20261221_s56/env_mjx_warp_8192.json",
            "raw/h100_20261221_s56/env_mjx_warp_1024.json"]
 WORLDS = [1024, 4096, 8192]
+# the tasks with contacts: these rates ran with MuJoCo Warp's contact arrays sized for one world and shared by all
+# the worlds of a call (fixed in session 58), so they are of a lighter simulation; cartpole and reacher disable
+# contacts and stand
+ONE_WORLD_BUFFER = {"cheetah_run", "walker_walk", "finger_spin", "ball_in_cup_catch"}
 
 table = {}  # (task, worlds) -> record
 for src in SOURCES:
@@ -30,7 +34,7 @@ for src in SOURCES:
             assert key not in table, f"{key} measured twice: {table[key]['file']} and {src}"
             table[key] = {"task": m["task"], "worlds": m["worlds"], "agent_steps_per_s": m["agent_steps_per_s"],
                           "ms_per_call": m["ms_per_call"], "card": d["device_kind"], "date": d["date"][:10],
-                          "file": "results/" + src}
+                          "file": "results/" + src, "valid": m["task"] not in ONE_WORLD_BUFFER}
 missing = [(t, w) for t in TASKS for w in WORLDS if (t, w) not in table]
 assert not missing, f"not measured: {missing}"
 
@@ -42,16 +46,18 @@ for j, w in enumerate(WORLDS):
         v = r["agent_steps_per_s"] / 1e3
         h200 = "H200" in r["card"]
         ax.bar(i + (j - 1) * width, v, width, color=f"C{j}", hatch="//" if h200 else None, edgecolor="white",
-               label=f"{w:,} worlds" if i == 0 else None)
-        ax.text(i + (j - 1) * width, v + 1.5, f"{v:.0f}", ha="center", fontsize=8)
+               alpha=1.0 if r["valid"] else 0.3, label=f"{w:,} worlds" if i == 0 else None)
+        ax.text(i + (j - 1) * width, v + 1.5, f"{v:.0f}", ha="center", fontsize=8, alpha=1.0 if r["valid"] else 0.5)
 ax.bar(0, 0, 0, color="grey", hatch="//", edgecolor="white", label="measured on an H200 (the rest: H100)")
-ax.set_xticks(range(len(TASKS)), ["\n".join(t.rsplit("_", 1)) for t in TASKS], fontsize=9)
+ax.set_xticks(range(len(TASKS)), ["\n".join(t.rsplit("_", 1)) + ("\n(not valid)" if t in ONE_WORLD_BUFFER else "")
+                                   for t in TASKS], fontsize=9)
 ax.set_ylabel("thousand agent steps / s")
 ax.set_ylim(0, 1.12 * max(r["agent_steps_per_s"] for r in table.values()) / 1e3)
 ax.legend(fontsize=9, loc="upper right")
 ax.set_title("mjx env alone, MuJoCo Warp physics + 84x84 ray-traced frame (3x3 rays, shadows) + frame stack; "
              "median of 3 windows\n(experiments.bench_env; 2026-12-16 and 2026-12-21; jax 0.11.2, mujoco 4.0.1, "
-             "mujoco-mjx 3.17.0, warp-lang 1.18.0)", fontsize=10)
+             "mujoco-mjx 3.17.0, warp-lang 1.18.0)\nfaded, not valid: tasks with contacts, measured with MuJoCo "
+             "Warp's contact buffer for ONE world shared by all (session 58); to be measured again", fontsize=10)
 fig.tight_layout()
 prefix = Path(sys.argv[1]) if len(sys.argv) > 1 else RES / "env_mjx_worlds"
 fig.savefig(prefix.with_suffix(".png"), dpi=110)
