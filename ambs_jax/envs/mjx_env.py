@@ -382,6 +382,14 @@ def load_model(task: str):
     return model
 
 
+def has_contacts(model) -> bool:
+    """Whether an MjModel simulates contacts (cartpole and reacher disable them), i.e. whether MuJoCo Warp's
+    contact buffer, which the worlds of one call share, matters for it."""
+    import mujoco
+
+    return not model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
+
+
 def control_sub_steps(task: str) -> int:
     """Simulator steps per dm-control environment step (its control timestep / the model timestep)."""
     from dm_control import suite
@@ -427,7 +435,7 @@ class MJXEnv:
             from ambs_jax.envs.mjx_render import require_warp
 
             require_warp()
-            if self.taskdef.world_model and not self.mj_model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT:
+            if self.taskdef.world_model and has_contacts(self.mj_model):
                 # Warp steps every world with the shared model; reacher's per-world target (model state) is safe
                 # only because reacher disables contacts, so nothing but its reward and pictures read it
                 raise ValueError(f"{task} keeps per-world state in its model and has contacts, which the Warp "

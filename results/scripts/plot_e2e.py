@@ -86,7 +86,8 @@ ax1.set_xlabel("env frames / s, all seeds, steady state (median over episodes)")
 ax1.set_title("steady state", fontsize=10)
 fig.suptitle("cheetah_run end to end on an H100 80GB HBM3, AMBS, batch 128, one update per agent step (action "
              "repeat 4)\nsessions 15, 21 and 57 (2026-12-15 to 12-21): jax 0.11.2; mjx: mujoco 4.0.1, mujoco-mjx "
-             "3.17.0, warp-lang 1.18.0", fontsize=10)
+             "3.17.0, warp-lang 1.18.0\nthe mjx run's ten worlds shared one world's contact buffer (session 58): "
+             "to be measured again", fontsize=10)
 fig.tight_layout()
 prefix = Path(sys.argv[1]) if len(sys.argv) > 1 else RES / "e2e_cheetah_h100"
 fig.savefig(prefix.with_suffix(".png"), dpi=110)

@@ -12,6 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 R = Path(__file__).resolve().parents[1] / "raw"
+sys.path.insert(0, str(R.parents[1]))
+from ambs_jax.envs.mjx_env import has_contacts, load_model  # noqa: E402
 
 
 def rows(path, worlds):
@@ -25,17 +27,23 @@ def ms(name, task="cartpole_swingup", worlds=3):
 jax_4k = rows(R / "h100_20261214b" / "env_mjx.json", 4096)
 warp_4k = rows(R / "h100_20261216" / "env_mjx_warp.json", 4096)
 tasks = [t for t in jax_4k if t in warp_4k]
+# Warp's rates for the tasks with contacts ran with one world's contact buffer shared by all (session 58): not valid
+invalid = {t for t in tasks if has_contacts(load_model(t))}
 fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [1.6, 1]})
 x = range(len(tasks))
 a.bar([i - 0.2 for i in x], [jax_4k[t]["agent_steps_per_s"] / 1e3 for t in tasks], 0.4, label="MJX JAX physics")
-a.bar([i + 0.2 for i in x], [warp_4k[t]["agent_steps_per_s"] / 1e3 for t in tasks], 0.4, label="MuJoCo Warp physics")
 for i, t in enumerate(tasks):
+    a.bar(i + 0.2, warp_4k[t]["agent_steps_per_s"] / 1e3, 0.4, color="C1", alpha=0.3 if t in invalid else 1.0,
+          label="MuJoCo Warp physics (faded: not valid)" if i == 0 else None)
     r = warp_4k[t]["agent_steps_per_s"] / jax_4k[t]["agent_steps_per_s"]
-    a.text(i + 0.2, warp_4k[t]["agent_steps_per_s"] / 1e3 + 1.5, f"{r:.1f}x", ha="center", fontsize=9)
-a.set_xticks(list(x), [t.replace("_", "\n", 1) for t in tasks], fontsize=9)
+    a.text(i + 0.2, warp_4k[t]["agent_steps_per_s"] / 1e3 + 1.5, f"{r:.1f}x", ha="center", fontsize=9,
+           alpha=0.5 if t in invalid else 1.0)
+a.set_xticks(list(x), [t.replace("_", "\n", 1) + ("\n(Warp not valid)" if t in invalid else "") for t in tasks],
+             fontsize=8)
 a.set_ylabel("thousand agent steps / s")
 a.set_ylim(0, 1.12 * max(m["agent_steps_per_s"] for m in warp_4k.values()) / 1e3)
-a.set_title("4,096 worlds, physics + 84x84 ray-traced frame (3x3 rays, shadows)", fontsize=10)
+a.set_title("4,096 worlds, physics + 84x84 ray-traced frame (3x3 rays, shadows)\nWarp faded: tasks with contacts, "
+            "measured with one world's contact buffer shared by all (session 58)", fontsize=9)
 a.legend()
 bars = [("JAX\nfull call", ms("env_mjx_fixed_full.json")),
         ("JAX\nphysics only", ms("env_mjx_fixed_physicsonly.json")),

@@ -1,7 +1,8 @@
 """The mjx env alone with MuJoCo Warp's physics (the default on a GPU) at 1,024 / 4,096 / 8,192 worlds for the six
 tasks (issue 11's table), gathered from the bench_env JSONs of sessions 18, 19, 20 and 56. Every number is an H100's
-but three 1,024-world ones (cheetah, walker, finger: session 19's H200), drawn hatched. Writes the PNG and a JSON
-that names each number's file and card.
+but three 1,024-world ones (cheetah, walker, finger: session 19's H200), drawn hatched. The four tasks with contacts
+are drawn faded and marked not valid: they ran with one world's contact buffer shared by all (session 58). Writes the
+PNG and a JSON that names each number's file and card.
 usage: python results/scripts/plot_mjx_worlds.py [OUT_PREFIX (default results/env_mjx_worlds)]"""
 import json
 import sys
@@ -15,6 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 RES = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(RES.parent))
 from ambs_jax.envs.dmc import PAPER_TASKS as TASKS  # noqa: E402
+from ambs_jax.envs.mjx_env import has_contacts, load_model  # noqa: E402
 
 SOURCES = ["raw/h100_20261216/env_mjx_warp.json", "raw/h200_20261216_s19/env_mjx_warp_1024.json",
            "raw/h100_20261216_s20/env_mjx_warp_8192.json", "raw/h100_20261221_s56/env_mjx_warp_8192.json",
@@ -23,7 +25,8 @@ WORLDS = [1024, 4096, 8192]
 # the tasks with contacts: these rates ran with MuJoCo Warp's contact arrays sized for one world and shared by all
 # the worlds of a call (fixed in session 58), so they are of a lighter simulation; cartpole and reacher disable
 # contacts and stand
-ONE_WORLD_BUFFER = {"cheetah_run", "walker_walk", "finger_spin", "ball_in_cup_catch"}
+ONE_WORLD_BUFFER = {t for t in TASKS if has_contacts(load_model(t))}
+assert ONE_WORLD_BUFFER == {"cheetah_run", "walker_walk", "finger_spin", "ball_in_cup_catch"}, ONE_WORLD_BUFFER
 
 table = {}  # (task, worlds) -> record
 for src in SOURCES:
