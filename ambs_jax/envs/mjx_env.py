@@ -44,13 +44,13 @@ from ambs_jax.config import MJX_PHYSICS
 from ambs_jax.envs.dmc import (ACTION_REPEAT, DEFAULT_ACTION_REPEAT, SUITE_EPISODE_SIM_STEPS, ensure_gl_backend,
                                split_task_name)
 
-# MuJoCo Warp's overflow bits (mujoco_warp.OverflowType) that mean it dropped something: NEFC (1), NJMAX_NNZ (2),
-# BROADPHASE (4), NARROWPHASE (8), CCD (16), HFIELD (32), NVMAX (128), EPA_HORIZON (256); not its solver's iteration
-# limits (512, 1024), which MuJoCo's C solver reaches too, nor sensor-only overflows
-DROPPED_OVERFLOWS = 1 | 2 | 4 | 8 | 16 | 32 | 128 | 256
+# MuJoCo Warp's overflow bits (mujoco_warp.OverflowType) that mean it dropped something, and what it dropped: NEFC (1),
+# NJMAX_NNZ (2), BROADPHASE (4), NARROWPHASE (8), CCD (16), HFIELD (32), NVMAX (128), EPA_HORIZON (256); not its
+# solver's iteration limits (512, 1024), which MuJoCo's C solver reaches too, nor sensor-only overflows
 OVERFLOW_NAMES = {1: "constraint rows (njmax)", 2: "constraint Jacobian (njmax_nnz)", 4: "broadphase pairs (naconmax)",
                   8: "contacts (naconmax)", 16: "CCD contacts", 32: "height-field contacts", 128: "island dofs (nvmax)",
                   256: "EPA horizon"}
+DROPPED_OVERFLOWS = sum(OVERFLOW_NAMES)  # their mask (distinct bits: the sum is the OR)
 
 
 def overflow_names(bits: int) -> list[str]:
