@@ -63,7 +63,14 @@ def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int, render_ov
         jax.block_until_ready(stacks)
         per_call.append((time.perf_counter() - t0) / iters)
     ms = 1e3 * float(np.median(per_call))
+    # Warp's dropped-buffer bits over the timed calls: a world that overflowed stepped wrong dynamics, so a rate
+    # with any is not a valid one (the contact buffer held one world's contacts until session 58)
+    from ambs_jax.envs.mjx_env import overflow_names
+
+    ovf = np.asarray(states.overflow).reshape(-1)
+    bits = int(np.bitwise_or.reduce(ovf)) if ovf.size else 0
     return {"task": task, "worlds": n, "action_repeat": env.action_repeat, "physics": physics, "ms_per_call": ms,
+            "overflow_worlds": int((ovf != 0).sum()), "overflow_bits": bits, "overflow": overflow_names(bits),
             "render": None if physics_only else dataclasses.asdict(rc),
             "agent_steps_per_s": n / (ms / 1e3), "env_steps_per_s": n * env.action_repeat / (ms / 1e3),
             "reset_compile_and_run_s": t_reset, "step_first_call_s": t_first,
@@ -202,7 +209,9 @@ def main(argv=None) -> int:
         record["mjx"].append(r)
         print(f"[env] {task:>18s} mjx {n:>6d} worlds ({record['variant']}): {r['ms_per_call']:9.2f} ms per call = "
               f"{r['agent_steps_per_s']:12,.0f} agent steps/s (first call {r['step_first_call_s']:.1f} s, reset "
-              f"{r['reset_compile_and_run_s']:.1f} s)", flush=True)
+              f"{r['reset_compile_and_run_s']:.1f} s)"
+              + (f"; OVERFLOW in {r['overflow_worlds']} worlds ({', '.join(r['overflow'])}): not valid"
+                 * bool(r["overflow_worlds"])), flush=True)
         save()
     if args.dmc:
         for task in tasks:
