@@ -14,7 +14,8 @@ for b in ${3:-mjx dmc}; do
   # so a call ends within LIMIT_S + ~50 s (those 15 s, then ~35 s for the site set-up and the tarball)
   timeout -s TERM -k 15 "$lim" python -m experiments.run --task cheetah_run --seeds "$seeds" --env-backend $b \
     --env-steps 8000 --seed-steps 250 --eval-every 0 --eval-episodes 1 --checkpoint-every 0 --no-save-replay \
-    --no-video --log-dir /tmp/runs --run-name $name --no-progress 2>&1 | grep -v absl | tee /tmp/runs/$name.log | tail -4
+    --no-video --log-dir /tmp/runs --run-name $name --no-progress 2>&1 | grep -v absl | tee /tmp/runs/$name.log \
+    | tail -4
   # the pool warns once per kind of world when Warp dropped contacts (a one-world buffer did until session 58)
   echo "[e2e] $b: $(grep -ci overflow /tmp/runs/$name.log) console lines name an overflow"
   if [ "$seeds" = 1 ]; then dirs=/tmp/runs/$name; else dirs=$(ls -d /tmp/runs/$name/seed*); fi
