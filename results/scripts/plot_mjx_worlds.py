@@ -28,16 +28,24 @@ WORLDS = [1024, 4096, 8192]
 ONE_WORLD_BUFFER = {t for t in TASKS if has_contacts(load_model(t))}
 assert ONE_WORLD_BUFFER == {"cheetah_run", "walker_walk", "finger_spin", "ball_in_cup_catch"}, ONE_WORLD_BUFFER
 
+# measured again with the contact buffer sized for the call's worlds (session 59; bench_env records Warp's overflow
+# bits): these replace the one-world-buffer rows of the same task and world count, and are valid when no world
+# overflowed
+RESIZED = []
+
 table = {}  # (task, worlds) -> record
-for src in SOURCES:
+for src in SOURCES + RESIZED:
     d = json.loads((RES / src).read_text())
     for m in d["mjx"]:
         if m["worlds"] in WORLDS and m.get("physics") == "warp":
             key = (m["task"], m["worlds"])
-            assert key not in table, f"{key} measured twice: {table[key]['file']} and {src}"
+            resized = src in RESIZED
+            if key in table and not (resized and not table[key]["valid"]):
+                raise AssertionError(f"{key} measured twice: {table[key]['file']} and {src}")
             table[key] = {"task": m["task"], "worlds": m["worlds"], "agent_steps_per_s": m["agent_steps_per_s"],
                           "ms_per_call": m["ms_per_call"], "card": d["device_kind"], "date": d["date"][:10],
-                          "file": "results/" + src, "valid": m["task"] not in ONE_WORLD_BUFFER}
+                          "file": "results/" + src, "overflow_worlds": m.get("overflow_worlds"),
+                          "valid": (m["task"] not in ONE_WORLD_BUFFER or resized) and not m.get("overflow_worlds")}
 missing = [(t, w) for t in TASKS for w in WORLDS if (t, w) not in table]
 assert not missing, f"not measured: {missing}"
 
@@ -52,15 +60,19 @@ for j, w in enumerate(WORLDS):
                alpha=1.0 if r["valid"] else 0.3, label=f"{w:,} worlds" if i == 0 else None)
         ax.text(i + (j - 1) * width, v + 1.5, f"{v:.0f}", ha="center", fontsize=8, alpha=1.0 if r["valid"] else 0.5)
 ax.bar(0, 0, 0, color="grey", hatch="//", edgecolor="white", label="measured on an H200 (the rest: H100)")
-ax.set_xticks(range(len(TASKS)), ["\n".join(t.rsplit("_", 1)) + ("\n(not valid)" if t in ONE_WORLD_BUFFER else "")
+invalid = [t for t in TASKS if not all(table[(t, w)]["valid"] for w in WORLDS)]
+ax.set_xticks(range(len(TASKS)), ["\n".join(t.rsplit("_", 1)) + ("\n(faded: not valid)" if t in invalid else "")
                                    for t in TASKS], fontsize=9)
 ax.set_ylabel("thousand agent steps / s")
 ax.set_ylim(0, 1.12 * max(r["agent_steps_per_s"] for r in table.values()) / 1e3)
 ax.legend(fontsize=9, loc="upper right")
+dates = " and ".join(sorted({r["date"] for r in table.values()}))
 ax.set_title("mjx env alone, MuJoCo Warp physics + 84x84 ray-traced frame (3x3 rays, shadows) + frame stack; "
-             "median of 3 windows\n(experiments.bench_env; 2026-12-16 and 2026-12-21; jax 0.11.2, mujoco 4.0.1, "
-             "mujoco-mjx 3.17.0, warp-lang 1.18.0)\nfaded, not valid: tasks with contacts, measured with MuJoCo "
-             "Warp's contact buffer for ONE world shared by all (session 58); to be measured again", fontsize=10)
+             f"median of 3 windows\n(experiments.bench_env; {dates}; jax 0.11.2, mujoco 4.0.1, "
+             "mujoco-mjx 3.17.0, warp-lang 1.18.0)" + ("\nfaded, not valid: measured with MuJoCo Warp's contact "
+                                                       "buffer for ONE world shared by all (session 58), or a world "
+                                                       "overflowed; to be measured again" if invalid else ""),
+             fontsize=10)
 fig.tight_layout()
 prefix = Path(sys.argv[1]) if len(sys.argv) > 1 else RES / "env_mjx_worlds"
 fig.savefig(prefix.with_suffix(".png"), dpi=110)
