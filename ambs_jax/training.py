@@ -641,7 +641,8 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
 
     def write_timings():
         for k in np.flatnonzero(alive):
-            write_timing(dirs[k], cfgs[k], ar, totals, time.time() - session_start, n_seeds=n)
+            write_timing(dirs[k], cfgs[k], ar, totals, time.time() - session_start, n_seeds=n,
+                         env_report=pool.env_report(k) if hasattr(pool, "env_report") else None)
 
     def stop_now(mid_episode: bool, why: str | None = None):
         """An early stop: checkpoint, timing.json for this session so far, and say why (default: a signal)."""
@@ -844,9 +845,10 @@ def load_conv_trunk(state, source) -> "learner.TrainState":
                          target_encoder={**state.target_encoder, "trunk": copy(trunk)})
 
 
-def write_timing(run_dir, cfg, ar, totals, wall_s, n_seeds: int = 1):
+def write_timing(run_dir, cfg, ar, totals, wall_s, n_seeds: int = 1, env_report: dict | None = None):
     """timing.json: where this session's wall time went, and the steady-state frame rate; written at the end of
-    the run and at an early stop (a signal, --stop-after), so a chunked run reports each chunk."""
+    the run and at an early stop (a signal, --stop-after), so a chunked run reports each chunk. `env_report`:
+    what the env pool says about this seed's session (the mjx pool: its physics and Warp's overflows)."""
     med = lambda xs: float(np.median(xs)) if xs else None  # noqa: E731
     spa = ar * cfg.worlds_per_seed  # env steps per agent step
     out = {
@@ -872,7 +874,7 @@ def write_timing(run_dir, cfg, ar, totals, wall_s, n_seeds: int = 1):
             "env_s: host time stepping the envs of all seeds (render + physics; parallel worker processes for "
             "several seeds); learner_wait_s: host time in act + update dispatch, i.e. waiting for the device (the "
             "update overlaps env.step); ") + "medians over episodes with exactly one update per agent step.",
-    }
+    } | (env_report or {})
     (Path(run_dir) / "timing.json").write_text(json.dumps(out, indent=2))
 
 

@@ -180,6 +180,9 @@ def test_mjx_training_run_writes_everything(tmp_path):
     assert saved["env_backend"] == "mjx"
     assert cfg.mjx_physics == "auto" and saved["mjx_physics"] == "jax"  # auto, resolved on the CPU
     assert pool.env.physics == "jax"
+    timing = json.loads((d / "timing.json").read_text())  # what the simulator was, and that it dropped nothing
+    assert timing["physics"] == "jax" and timing["warp_overflow"] == {
+        "training_episodes": 0, "evaluations": 0, "training_dropped": [], "evaluation_dropped": []}
     assert Checkpointer(d / "checkpoints").latest_step() == 40
     cols = train[0].split(",")
     row = dict(zip(cols, train[1].split(",")))

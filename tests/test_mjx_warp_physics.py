@@ -61,12 +61,16 @@ def test_warp_physics_is_chosen_and_refused_clearly(tmp_path):
     eval_env = programs(cfg.task, cfg.action_repeat, 2 * cfg.eval_episodes, pool.k, pool.render_config, "warp")[0]
     assert eval_env.worlds == 2 * cfg.eval_episodes  # (cached: the pool's own evaluation programs)
     # an episode whose worlds Warp flagged is named once per kind of world, with the buffer it dropped
-    with pytest.warns(RuntimeWarning, match=r"dropped broadphase pairs \(naconmax\) stepping the 3 evaluation"):
-        pool._check_overflow(SimpleNamespace(overflow=np.array([0, 4, 4 | 512])), "evaluation")
+    with pytest.warns(RuntimeWarning, match=r"dropped broadphase pairs \(naconmax\) stepping the 4 evaluation"):
+        pool._check_overflow(SimpleNamespace(overflow=np.array([0, 0, 4, 4 | 512])), "evaluation")  # seed 1's
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        pool._check_overflow(SimpleNamespace(overflow=np.array([8])), "evaluation")  # warned already
+        pool._check_overflow(SimpleNamespace(overflow=np.array([8, 0, 0, 0])), "evaluation")  # warned already
         pool._check_overflow(SimpleNamespace(overflow=np.array([0, 512])), "training")  # solver limits only
+    # each seed's timing.json counts its own evaluations and training episodes that dropped something
+    for k, dropped in enumerate([["contacts (naconmax)"], ["broadphase pairs (naconmax)"]]):
+        assert pool.env_report(k) == {"physics": "warp", "warp_overflow": {
+            "training_episodes": 0, "evaluations": 1, "training_dropped": [], "evaluation_dropped": dropped}}
     with pytest.raises(ValueError, match="needs --env-backend mjx"):
         cfg.replace(env_backend="dmc").validate()
     with pytest.raises(ValueError, match="must be one of auto, jax, warp"):

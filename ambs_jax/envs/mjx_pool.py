@@ -87,6 +87,9 @@ class MJXPool:
         self._t = 0  # agent steps since the training worlds' reset
         self._all_live = jnp.ones((self.n * self.w,), bool)  # the training worlds always step
         self.overflow_warned = {"training": False, "evaluation": False}
+        # per seed and kind of world: episodes in which Warp dropped something, and the OR of what (timing.json)
+        self.overflow_episodes = {w: np.zeros(self.n, np.int64) for w in ("training", "evaluation")}
+        self.overflow_bits = {w: np.zeros(self.n, np.int64) for w in ("training", "evaluation")}
 
     def _check_overflow(self, states, which: str) -> None:
         """At an episode's end (the host reads the device then anyway): warn, once per kind of world, if MuJoCo
@@ -94,6 +97,9 @@ class MJXPool:
         from ambs_jax.envs.mjx_env import DROPPED_OVERFLOWS, overflow_names
 
         bits = np.asarray(states.overflow) & DROPPED_OVERFLOWS
+        per_seed = bits.reshape(self.n, -1)
+        self.overflow_episodes[which] += (per_seed != 0).any(axis=1)
+        self.overflow_bits[which] |= np.bitwise_or.reduce(per_seed, axis=1)
         if self.overflow_warned[which] or not bits.any():
             return
         self.overflow_warned[which] = True
@@ -102,6 +108,18 @@ class MJXPool:
                       f"({int((bits != 0).sum())} flagged), so their physics was not MuJoCo's. The pool sizes "
                       "Warp's buffers for its worlds from MJX's one-world defaults, which this model outgrew: "
                       "run with --mjx-physics jax (warned once)", RuntimeWarning, stacklevel=3)
+
+    def env_report(self, k: int) -> dict:
+        """Seed k's Warp overflows this session, for its timing.json: the training episodes and the evaluations
+        (all their episodes) in which MuJoCo Warp dropped contacts or constraint rows in any of the seed's worlds,
+        and what it dropped (zeros and empty lists: every step was MuJoCo's physics)."""
+        from ambs_jax.envs.mjx_env import overflow_names
+
+        ep, bits = self.overflow_episodes, self.overflow_bits
+        return {"physics": self.env.physics, "warp_overflow": {
+            "training_episodes": int(ep["training"][k]), "evaluations": int(ep["evaluation"][k]),
+            "training_dropped": overflow_names(bits["training"][k]),
+            "evaluation_dropped": overflow_names(bits["evaluation"][k])}}
 
     def _draw(self, which: int, per_seed: int):
         """Fresh reset keys (seeds * per_seed,) for the training (0) or evaluation (1) worlds; the seeds' keys
