@@ -30,7 +30,8 @@ if p.exists():
     t = json.loads(p.read_text()); s = t["steady_state"]
     print(f"[e2e] {sys.argv[2]} x{t['n_seeds']}: {s['env_frames_per_s_all_seeds']} frames/s all seeds; env "
           f"{s['env_ms_per_agent_step']} ms, learner {s['learner_wait_ms_per_agent_step']} ms per agent step; "
-          f"wall {t['wall_s']:.0f} s; {t['agent_steps']} agent steps, {s['episodes']} steady episodes")
+          f"wall {t['wall_s']:.0f} s; {t['agent_steps']} agent steps, {s['episodes']} steady episodes"
+          + (f"; {t['physics']} physics, Warp overflow (seed 0) {t['warp_overflow']}" if "physics" in t else ""))
 else:
     print(f"[e2e] {sys.argv[2]}: no timing.json (cut by the limit before the training loop began)")
 PY
