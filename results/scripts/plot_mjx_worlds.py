@@ -1,8 +1,9 @@
 """The mjx env alone with MuJoCo Warp's physics (the default on a GPU) at 1,024 / 4,096 / 8,192 worlds for the six
 tasks (issue 11's table), gathered from the bench_env JSONs of sessions 18, 19, 20 and 56. Every number is an H100's
 but three 1,024-world ones (cheetah, walker, finger: session 19's H200), drawn hatched. The four tasks with contacts
-are drawn faded and marked not valid: they ran with one world's contact buffer shared by all (session 58). Writes the
-PNG and a JSON that names each number's file and card.
+ran with one world's contact buffer shared by all (session 58): drawn faded and marked not valid until a JSON named
+in RESIZED (measured with the sized buffer) replaces them. Writes the PNG and a JSON that names each number's file
+and card.
 usage: python results/scripts/plot_mjx_worlds.py [OUT_PREFIX (default results/env_mjx_worlds)]"""
 import json
 import sys
