@@ -68,7 +68,7 @@ def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int, render_ov
     from ambs_jax.envs.mjx_env import overflow_names
 
     ovf = np.asarray(states.overflow).reshape(-1)
-    bits = int(np.bitwise_or.reduce(ovf)) if ovf.size else 0
+    bits = int(np.bitwise_or.reduce(ovf))
     return {"task": task, "worlds": n, "action_repeat": env.action_repeat, "physics": physics, "ms_per_call": ms,
             "overflow_worlds": int((ovf != 0).sum()), "overflow_bits": bits, "overflow": overflow_names(bits),
             "render": None if physics_only else dataclasses.asdict(rc),

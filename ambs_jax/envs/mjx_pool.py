@@ -86,8 +86,8 @@ class MJXPool:
         self._train = self._eval = None  # (EnvState batch, frame stacks) / EnvState batch
         self._t = 0  # agent steps since the training worlds' reset
         self._all_live = jnp.ones((self.n * self.w,), bool)  # the training worlds always step
-        self.overflow_warned = {"training": False, "evaluation": False}
-        # per seed and kind of world: episodes in which Warp dropped something, and the OR of what (timing.json)
+        # per seed and kind of world: episodes in which Warp dropped something, and the OR of what (timing.json;
+        # the first such episode of a kind is the one that warns)
         self.overflow_episodes = {w: np.zeros(self.n, np.int64) for w in ("training", "evaluation")}
         self.overflow_bits = {w: np.zeros(self.n, np.int64) for w in ("training", "evaluation")}
 
@@ -98,11 +98,11 @@ class MJXPool:
 
         bits = np.asarray(states.overflow) & DROPPED_OVERFLOWS
         per_seed = bits.reshape(self.n, -1)
+        warned = self.overflow_episodes[which].any()
         self.overflow_episodes[which] += (per_seed != 0).any(axis=1)
         self.overflow_bits[which] |= np.bitwise_or.reduce(per_seed, axis=1)
-        if self.overflow_warned[which] or not bits.any():
+        if warned or not bits.any():
             return
-        self.overflow_warned[which] = True
         names = ", ".join(overflow_names(np.bitwise_or.reduce(bits.ravel())))
         warnings.warn(f"MuJoCo Warp dropped {names} stepping the {bits.size} {which} worlds this episode "
                       f"({int((bits != 0).sum())} flagged), so their physics was not MuJoCo's. The pool sizes "

@@ -41,7 +41,7 @@ for src in SOURCES + RESIZED:
         if m["worlds"] in WORLDS and m.get("physics") == "warp":
             key = (m["task"], m["worlds"])
             resized = src in RESIZED
-            if key in table and not (resized and not table[key]["valid"]):
+            if key in table and (not resized or table[key]["valid"]):  # only a re-measure replaces a row
                 raise AssertionError(f"{key} measured twice: {table[key]['file']} and {src}")
             table[key] = {"task": m["task"], "worlds": m["worlds"], "agent_steps_per_s": m["agent_steps_per_s"],
                           "ms_per_call": m["ms_per_call"], "card": d["device_kind"], "date": d["date"][:10],
