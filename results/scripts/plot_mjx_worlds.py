@@ -1,9 +1,9 @@
 """The mjx env alone with MuJoCo Warp's physics (the default on a GPU) at 1,024 / 4,096 / 8,192 worlds for the six
-tasks (issue 11's table), gathered from the bench_env JSONs of sessions 18, 19, 20 and 56. Every number is an H100's
-but three 1,024-world ones (cheetah, walker, finger: session 19's H200), drawn hatched. The four tasks with contacts
-ran with one world's contact buffer shared by all (session 58): drawn faded and marked not valid until a JSON named
-in RESIZED (measured with the sized buffer) replaces them. Writes the PNG and a JSON that names each number's file
-and card.
+tasks (issue 11's table), gathered from the bench_env JSONs of sessions 18, 19, 20, 56 and 61. Every number is an
+H100's. The four tasks with contacts first ran with one world's contact buffer shared by all (session 58); session
+61 measured them again with the buffer sized for the call's worlds (the JSON named in RESIZED), and those rows
+replace the old ones. A row is drawn faded and marked not valid if it still has the one-world buffer or a world
+overflowed. Writes the PNG and a JSON that names each number's file and card.
 usage: python results/scripts/plot_mjx_worlds.py [OUT_PREFIX (default results/env_mjx_worlds)]"""
 import json
 import sys
@@ -29,10 +29,10 @@ WORLDS = [1024, 4096, 8192]
 ONE_WORLD_BUFFER = {t for t in TASKS if has_contacts(load_model(t))}
 assert ONE_WORLD_BUFFER == {"cheetah_run", "walker_walk", "finger_spin", "ball_in_cup_catch"}, ONE_WORLD_BUFFER
 
-# measured again with the contact buffer sized for the call's worlds (session 59; bench_env records Warp's overflow
+# measured again with the contact buffer sized for the call's worlds (session 61; bench_env records Warp's overflow
 # bits): these replace the one-world-buffer rows of the same task and world count, and are valid when no world
 # overflowed
-RESIZED = []
+RESIZED = ["raw/h100_20261222_s61/env_mjx.json"]
 
 table = {}  # (task, worlds) -> record
 for src in SOURCES + RESIZED:
@@ -60,17 +60,22 @@ for j, w in enumerate(WORLDS):
         ax.bar(i + (j - 1) * width, v, width, color=f"C{j}", hatch="//" if h200 else None, edgecolor="white",
                alpha=1.0 if r["valid"] else 0.3, label=f"{w:,} worlds" if i == 0 else None)
         ax.text(i + (j - 1) * width, v + 1.5, f"{v:.0f}", ha="center", fontsize=8, alpha=1.0 if r["valid"] else 0.5)
-ax.bar(0, 0, 0, color="grey", hatch="//", edgecolor="white", label="measured on an H200 (the rest: H100)")
+if any("H200" in r["card"] for r in table.values()):
+    ax.bar(0, 0, 0, color="grey", hatch="//", edgecolor="white", label="measured on an H200 (the rest: H100)")
 invalid = [t for t in TASKS if not all(table[(t, w)]["valid"] for w in WORLDS)]
 ax.set_xticks(range(len(TASKS)), ["\n".join(t.rsplit("_", 1)) + ("\n(faded: not valid)" if t in invalid else "")
                                    for t in TASKS], fontsize=9)
 ax.set_ylabel("thousand agent steps / s")
-ax.set_ylim(0, 1.12 * max(r["agent_steps_per_s"] for r in table.values()) / 1e3)
-ax.legend(fontsize=9, loc="upper right")
-dates = " and ".join(sorted({r["date"] for r in table.values()}))
+ax.set_ylim(0, 1.25 * max(r["agent_steps_per_s"] for r in table.values()) / 1e3)
+ax.legend(fontsize=9, loc="upper left", ncol=4)
+dates = sorted({r["date"] for r in table.values()})
+dates = ", ".join(dates[:-1]) + " and " + dates[-1] if len(dates) > 1 else dates[0]
+resized = [t.rsplit("_", 1)[0] for t in TASKS if any(table[(t, w)]["file"][len("results/"):] in RESIZED for w in WORLDS)]
 ax.set_title("mjx env alone, MuJoCo Warp physics + 84x84 ray-traced frame (3x3 rays, shadows) + frame stack; "
              f"median of 3 windows\n(experiments.bench_env; {dates}; jax 0.11.2, mujoco 4.0.1, "
-             "mujoco-mjx 3.17.0, warp-lang 1.18.0)" + ("\nfaded, not valid: measured with MuJoCo Warp's contact "
+             "mujoco-mjx 3.17.0, warp-lang 1.18.0)"
+             + (f"\n{', '.join(resized)}: contact buffer sized for the call's worlds (session 61), no world overflowed"
+                if resized and not invalid else "") + ("\nfaded, not valid: measured with MuJoCo Warp's contact "
                                                        "buffer for ONE world shared by all (session 58), or a world "
                                                        "overflowed; to be measured again" if invalid else ""),
              fontsize=10)
