@@ -103,11 +103,16 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
 
     released = [load_released(d) for d in a.released]
+    labels = [r["label"] for r in released]
+    for d, r in zip(a.released, released):  # the same seed run twice (two sessions): name the run's folder too
+        if labels.count(r["label"]) > 1:
+            r["label"] += f" ({d.resolve().parent.name})"
     seed_dirs = sorted(a.ours.glob("seed*")) or [a.ours]
     ours = [load_ours(d) for d in seed_dirs]
     horizon = max((s for r in released for s, _ in r["eval"] + r["alpha"]), default=0)
 
     import matplotlib  # noqa: PLC0415
+    import matplotlib.ticker  # noqa: PLC0415
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
@@ -125,27 +130,32 @@ def main(argv=None) -> int:
             ax.plot(xs, ys, color="C0", alpha=0.5 + 0.5 * i / max(1, len(ours) - 1), lw=1.2, ls="--",
                     marker="s" if key == "eval" else ".", ms=4, label=r["label"])
         ax.set_xlabel("env steps")
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1e3:g}K" if x else "0"))
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         if key == "critic_loss":
             ax.set_yscale("log")
-    axes[0].legend(fontsize=7)
+    axes[1].legend(*axes[0].get_legend_handles_labels(), fontsize=7, loc="upper right")  # α's empty corner
     fig.suptitle(a.title or "released PyTorch code (red, solid) vs ambs_jax (blue, dashed)")
     fig.tight_layout()
     a.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(a.out.with_suffix(".png"), dpi=110)
 
     checkpoints = sorted({s for r in released for s, _ in r["eval"]})
+    last = [max((s for s, _ in r["eval"] + r["alpha"] + r["critic_loss"]), default=0) for r in released]
+
+    def at(series, env_step, end):  # None past the run's last logged step (a run cut earlier has no value there)
+        return value_at(series, env_step) if env_step <= end else None
+
     summary = {
         "released_dirs": [str(d) for d in a.released],
         "ours_dir": str(a.ours),
-        "eval": {str(s): {"released": [value_at(r["eval"], s) for r in released],
+        "eval": {str(s): {"released": [at(r["eval"], s, e) for r, e in zip(released, last)],
                           "ours": [value_at(r["eval"], s) for r in ours]} for s in checkpoints},
-        "alpha": {str(s): {"released": [value_at(r["alpha"], s) for r in released],
+        "alpha": {str(s): {"released": [at(r["alpha"], s, e) for r, e in zip(released, last)],
                            "ours": [value_at(r["alpha"], s) for r in ours]}
                   for s in range(5000, int(horizon) + 1, 5000)},
-        "released_last_env_step": [max((s for s, _ in r["eval"] + r["alpha"] + r["critic_loss"]), default=0)
-                                   for r in released],
+        "released_last_env_step": last,
     }
     a.out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
     print(json.dumps(summary["eval"]), "\n", json.dumps(summary["alpha"]))

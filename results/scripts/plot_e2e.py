@@ -1,11 +1,12 @@
 """cheetah_run end to end on an H100 (issue 11's second speed number): env frames/s of training, all seeds together,
 for 10 seeds in one process on the mjx backend (10 worlds stepped and ray-traced on the GPU, frames straight into
 the device replay) and on dm-control (10 worker processes rendering with EGL), same card, same call pair (session
-57). Beside them, the same loop with 1 seed (session 15) and 3 seeds (session 21), and the authors' released PyTorch
-code, 3 seeds as parallel processes on one card (session 57). All H100 80GB HBM3. Steady state: medians over the
-episodes with one update per agent step (ours, `loop_stats.steady`); for the released code, over its console's
-episode durations from the second learning episode on (the first holds its start-up; 1,000 env frames an episode).
-Writes the PNG and a JSON naming each number's file.
+57; that mjx run's ten worlds shared one world's contact buffer), and the mjx run again with the buffer sized for
+its worlds on another H100 (session 61). Beside them, the same loop with 1 seed (session 15) and 3 seeds (session
+21), and the authors' released PyTorch code, 1 seed alone (session 61) and 3 seeds as parallel processes on one card
+(session 57). All H100 80GB HBM3. Steady state: medians over the episodes with one update per agent step (ours,
+`loop_stats.steady`); for the released code, over its console's episode durations from the second learning episode
+on (the first holds its start-up; 1,000 env frames an episode). Writes the PNG and a JSON naming each number's file.
 usage: python results/scripts/plot_e2e.py [OUT_PREFIX (default results/e2e_cheetah_h100)]"""
 import json
 import statistics
@@ -25,15 +26,20 @@ from loop_stats import steady  # noqa: E402  (it puts the project root on sys.pa
 from ambs_jax.logging import read_csv  # noqa: E402
 
 S57 = "raw/h100_20261221_s57"
-TEN = {"mjx": f"{S57}/e2e10_mjx/seed0", "dmc": f"{S57}/e2e10_dmc/seed0"}  # one loop: every seed's timing is the same
+S61 = "raw/h100_20261222_s61"
+# one loop: every seed's timing is the same
+TEN = {"mjx": f"{S57}/e2e10_mjx/seed0", "dmc": f"{S57}/e2e10_dmc/seed0", "mjx_sized": f"{S61}/e2e10_mjx/seed0"}
 OURS = [  # (label, train.csv, seeds, command)
     ("ambs_jax, dm-control, 1 seed (s15)", "raw/h100_20261215/e2e1_dmc/e2e1_dmc_train.csv", 1, "scripts/gpu_e2e.sh 1 150 dmc"),
     ("ambs_jax, dm-control, 3 seeds (s21)", "raw/h100_20261216_s21/cheetah_run_3seeds_100000alphalr1e3/seed0/train.csv", 3,
      "scripts/gpu_learn.sh cheetah_run 3 100000 550 --alpha-lr 1e-3 (with evaluations)"),
-    ("ambs_jax, dm-control, 10 seeds", f"{TEN['dmc']}/train.csv", 10, "scripts/gpu_e2e.sh 10 330 dmc"),
-    ("ambs_jax, mjx, 10 seeds", f"{TEN['mjx']}/train.csv", 10, "scripts/gpu_e2e.sh 10 330 mjx"),
+    ("ambs_jax, dm-control, 10 seeds (s57)", f"{TEN['dmc']}/train.csv", 10, "scripts/gpu_e2e.sh 10 330 dmc"),
+    ("ambs_jax, mjx, 10 seeds (s57, one-world buffer)", f"{TEN['mjx']}/train.csv", 10, "scripts/gpu_e2e.sh 10 330 mjx"),
+    ("ambs_jax, mjx, 10 seeds (s61, sized buffer)", f"{TEN['mjx_sized']}/train.csv", 10,
+     "scripts/gpu_e2e.sh 10 450 mjx"),
 ]
 RELEASED = [f"{S57}/released_cheetah_run_seed{s}.out" for s in (1, 2, 3)]
+RELEASED_ONE = [f"{S61}/released_cheetah_run_seed1.out"]  # one process alone on the card, to 40K env steps
 
 
 def released_steady(paths):
@@ -50,13 +56,19 @@ for label, csv, n, cmd in OURS:
                  "ms_per_agent_step": 4000 / s["env_frames_per_s"], "steady_episodes": s["episodes"],
                  "file": "results/" + csv, "command": cmd})
 r = released_steady(RELEASED)
-rows.insert(2, {"label": "released PyTorch code, 3 seeds", "seeds": 3,
+rows.insert(2, {"label": "released PyTorch code, 3 seeds (s57)", "seeds": 3,
                 "env_frames_per_s_all_seeds": 3 * r["env_frames_per_s"], "ms_per_agent_step": 4000 / r["env_frames_per_s"],
                 "steady_episodes": r["episodes"], "file": [f"results/{p}" for p in RELEASED],
                 "command": 'scripts/gpu_released.sh 10000 535 cheetah run 4 "1 2 3" (3 processes, one card)'})
+r = released_steady(RELEASED_ONE)
+rows.insert(1, {"label": "released PyTorch code, 1 seed (s61)", "seeds": 1,
+                "env_frames_per_s_all_seeds": r["env_frames_per_s"], "ms_per_agent_step": 4000 / r["env_frames_per_s"],
+                "steady_episodes": r["episodes"], "file": [f"results/{p}" for p in RELEASED_ONE],
+                "command": "scripts/gpu_released.sh 10000 535 cheetah run 4 1"})
 
 fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(14, 4.8), gridspec_kw={"width_ratios": [1.1, 1.2]})
-for j, (b, name) in enumerate([("dmc", "dm-control workers"), ("mjx", "mjx (GPU physics + ray-traced frames)")]):
+for j, (b, name) in enumerate([("dmc", "dm-control workers"), ("mjx", "mjx (GPU physics + ray-traced frames)"),
+                               ("mjx_sized", "mjx, sized contact buffer (s61, another H100)")]):
     c = read_csv(RES / TEN[b] / "train.csv")
     ax0.plot(c["env_step"] / 1e3 - 0.5, c["fps"] * 10, marker="o", color=f"C{j}", label=f"10 seeds, {name}")
 ax0.set_yscale("log")
@@ -71,9 +83,9 @@ ax0.text(5.0, 250, "steady state: one update per agent step", ha="center", va="t
 ax0.set_ylim(40, 6e3)
 ax0.legend(fontsize=8, loc="upper right")
 ax0.grid(alpha=0.3, which="both")
-ax0.set_title("per episode (the two 10-seed runs)", fontsize=10)
+ax0.set_title("per episode (the three 10-seed runs)", fontsize=10)
 
-colors = ["C7", "C7", "C3", "C0", "C1"]
+colors = ["C7", "C3", "C7", "C3", "C0", "C1", "C2"]
 ys = range(len(rows))
 ax1.barh(ys, [q["env_frames_per_s_all_seeds"] for q in rows], color=colors)
 for y, q in zip(ys, rows):
@@ -85,9 +97,9 @@ ax1.set_xlim(0, 1.6 * max(q["env_frames_per_s_all_seeds"] for q in rows))
 ax1.set_xlabel("env frames / s, all seeds, steady state (median over episodes)")
 ax1.set_title("steady state", fontsize=10)
 fig.suptitle("cheetah_run end to end on an H100 80GB HBM3, AMBS, batch 128, one update per agent step (action "
-             "repeat 4)\nsessions 15, 21 and 57 (2026-12-15 to 12-21): jax 0.11.2; mjx: mujoco 4.0.1, mujoco-mjx "
-             "3.17.0, warp-lang 1.18.0\nthe mjx run's ten worlds shared one world's contact buffer (session 58): "
-             "to be measured again", fontsize=10)
+             "repeat 4)\nsessions 15, 21, 57 and 61 (2026-12-15 to 12-22): jax 0.11.2; mjx: mujoco 4.0.1, mujoco-mjx "
+             "3.17.0, warp-lang 1.18.0\nsession 57's mjx run: ten worlds sharing one world's contact buffer "
+             "(session 58); session 61's: sized for the ten, no overflow", fontsize=10)
 fig.tight_layout()
 prefix = Path(sys.argv[1]) if len(sys.argv) > 1 else RES / "e2e_cheetah_h100"
 fig.savefig(prefix.with_suffix(".png"), dpi=110)
@@ -95,4 +107,4 @@ summary = {"what": __doc__.split("\nusage")[0], "rows": rows,
            "ten_seed_timing": {b: json.loads((RES / TEN[b] / "timing.json").read_text()) for b in TEN}}
 prefix.with_suffix(".json").write_text(json.dumps(summary, indent=2) + "\n")
 for q in rows:
-    print(f"{q['label']:36s} {q['env_frames_per_s_all_seeds']:7.1f} frames/s  {q['ms_per_agent_step']:6.1f} ms/step")
+    print(f"{q['label']:48s} {q['env_frames_per_s_all_seeds']:7.1f} frames/s  {q['ms_per_agent_step']:6.1f} ms/step")

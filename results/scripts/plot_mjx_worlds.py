@@ -70,7 +70,8 @@ ax.set_ylim(0, 1.25 * max(r["agent_steps_per_s"] for r in table.values()) / 1e3)
 ax.legend(fontsize=9, loc="upper left", ncol=4)
 dates = sorted({r["date"] for r in table.values()})
 dates = ", ".join(dates[:-1]) + " and " + dates[-1] if len(dates) > 1 else dates[0]
-resized = [t.rsplit("_", 1)[0] for t in TASKS if any(table[(t, w)]["file"][len("results/"):] in RESIZED for w in WORLDS)]
+resized = [t.rsplit("_", 1)[0] for t in TASKS
+           if any(table[(t, w)]["file"].removeprefix("results/") in RESIZED for w in WORLDS)]
 ax.set_title("mjx env alone, MuJoCo Warp physics + 84x84 ray-traced frame (3x3 rays, shadows) + frame stack; "
              f"median of 3 windows\n(experiments.bench_env; {dates}; jax 0.11.2, mujoco 4.0.1, "
              "mujoco-mjx 3.17.0, warp-lang 1.18.0)"
