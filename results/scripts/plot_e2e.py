@@ -39,7 +39,7 @@ OURS = [  # (label, train.csv, seeds, command)
      "scripts/gpu_e2e.sh 10 450 mjx"),
 ]
 RELEASED = [f"{S57}/released_cheetah_run_seed{s}.out" for s in (1, 2, 3)]
-RELEASED_ONE = [f"{S61}/released_cheetah_run_seed1.out"]  # one process alone on the card, to 40K env steps
+RELEASED_ONE = [f"{S61}/released_cheetah_run_seed1.out"]  # one process alone on the card, to 39K env steps
 
 
 def released_steady(paths):
