@@ -28,22 +28,20 @@ def update_ms(d, batch, k=1):
     return r["ms_per_update"]
 
 
-f256, k4, bf, seeds = (load(n) for n in ("benchmark_float32_b256", "benchmark_k4_b512", "benchmark_bfloat16_b256_512",
-                                         "benchmark_seeds_map"))
-src = {n: f"results/{RAW}/{n}.json" for n in ("benchmark_float32_b256", "benchmark_k4_b512",
-                                                "benchmark_bfloat16_b256_512", "benchmark_seeds_map")}
-panels = [
+NAMES = ("benchmark_float32_b256", "benchmark_k4_b512", "benchmark_bfloat16_b256_512", "benchmark_seeds_map")
+f256, k4, bf, seeds = (load(n) for n in NAMES)
+panels = [  # (title, [(label, ms, color, source JSON)])
     ("float32 against the bfloat16 conv trunk", [
-        ("f32 B=256", update_ms(f256, 256), "C0", src["benchmark_float32_b256"]),
-        ("bf16 B=256", update_ms(bf, 256), "C1", src["benchmark_bfloat16_b256_512"]),
-        ("f32 B=512", update_ms(k4, 512), "C0", src["benchmark_k4_b512"]),
-        ("bf16 B=512", update_ms(bf, 512), "C1", src["benchmark_bfloat16_b256_512"])]),
+        ("f32 B=256", update_ms(f256, 256), "C0", NAMES[0]),
+        ("bf16 B=256", update_ms(bf, 256), "C1", NAMES[2]),
+        ("f32 B=512", update_ms(k4, 512), "C0", NAMES[1]),
+        ("bf16 B=512", update_ms(bf, 512), "C1", NAMES[2])]),
     ("K updates fused per call (lax.scan), B=512", [
-        ("K=1", update_ms(k4, 512, 1), "C0", src["benchmark_k4_b512"]),
-        ("K=4", update_ms(k4, 512, 4), "C2", src["benchmark_k4_b512"])]),
+        ("K=1", update_ms(k4, 512, 1), "C0", NAMES[1]),
+        ("K=4", update_ms(k4, 512, 4), "C2", NAMES[1])]),
     ("N seeds in one call (lax.map), B=128, per seed",
-     [("1 seed", update_ms(seeds, 128), "C0", src["benchmark_seeds_map"])]
-     + [(f"{r['n_seeds']} seeds", r["ms_per_seed_update"], "C4", src["benchmark_seeds_map"])
+     [("1 seed", update_ms(seeds, 128), "C0", NAMES[3])]
+     + [(f"{r['n_seeds']} seeds", r["ms_per_seed_update"], "C4", NAMES[3])
         for r in seeds["seed_records"] if r["strategy"] == "map"]),
 ]
 fig, axes = plt.subplots(1, 3, figsize=(13, 4.2), gridspec_kw={"width_ratios": [4, 2, 3]})
@@ -61,7 +59,8 @@ fig.tight_layout()
 prefix = Path(sys.argv[1]) if len(sys.argv) > 1 else RES / "benchmark_h100_s61"
 fig.savefig(prefix.with_suffix(".png"), dpi=110)
 summary = {"what": __doc__.split("\nusage")[0],
-           "panels": {t: [{"label": b[0], "ms_per_update": b[1], "file": b[3]} for b in bars] for t, bars in panels}}
+           "panels": {t: [{"label": b[0], "ms_per_update": b[1], "file": f"results/{RAW}/{b[3]}.json"} for b in bars]
+                      for t, bars in panels}}
 prefix.with_suffix(".json").write_text(json.dumps(summary, indent=2) + "\n")
 print("wrote", prefix.with_suffix(".png"))
 for t, bars in panels:

@@ -49,22 +49,25 @@ def released_steady(paths):
     med = statistics.median(durations)
     return {"episodes": len(durations), "median_episode_s": med, "env_frames_per_s": 1000 / med}
 
+
+def released_row(label, paths, cmd):
+    """One process per seed (paths: their consoles), so all seeds' frames/s = seeds x one process's."""
+    r = released_steady(paths)
+    return {"label": label, "seeds": len(paths), "env_frames_per_s_all_seeds": len(paths) * r["env_frames_per_s"],
+            "ms_per_agent_step": 4000 / r["env_frames_per_s"], "steady_episodes": r["episodes"],
+            "file": [f"results/{p}" for p in paths], "command": cmd}
+
+
 rows = []
 for label, csv, n, cmd in OURS:
     s = steady(RES / csv)
     rows.append({"label": label, "seeds": n, "env_frames_per_s_all_seeds": s["env_frames_per_s"] * n,
                  "ms_per_agent_step": 4000 / s["env_frames_per_s"], "steady_episodes": s["episodes"],
                  "file": "results/" + csv, "command": cmd})
-r = released_steady(RELEASED)
-rows.insert(2, {"label": "released PyTorch code, 3 seeds (s57)", "seeds": 3,
-                "env_frames_per_s_all_seeds": 3 * r["env_frames_per_s"], "ms_per_agent_step": 4000 / r["env_frames_per_s"],
-                "steady_episodes": r["episodes"], "file": [f"results/{p}" for p in RELEASED],
-                "command": 'scripts/gpu_released.sh 10000 535 cheetah run 4 "1 2 3" (3 processes, one card)'})
-r = released_steady(RELEASED_ONE)
-rows.insert(1, {"label": "released PyTorch code, 1 seed (s61)", "seeds": 1,
-                "env_frames_per_s_all_seeds": r["env_frames_per_s"], "ms_per_agent_step": 4000 / r["env_frames_per_s"],
-                "steady_episodes": r["episodes"], "file": [f"results/{p}" for p in RELEASED_ONE],
-                "command": "scripts/gpu_released.sh 10000 535 cheetah run 4 1"})
+rows.insert(2, released_row("released PyTorch code, 3 seeds (s57)", RELEASED,
+                            'scripts/gpu_released.sh 10000 535 cheetah run 4 "1 2 3" (3 processes, one card)'))
+rows.insert(1, released_row("released PyTorch code, 1 seed (s61)", RELEASED_ONE,
+                            "scripts/gpu_released.sh 10000 535 cheetah run 4 1"))
 
 fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(14, 4.8), gridspec_kw={"width_ratios": [1.1, 1.2]})
 for j, (b, name) in enumerate([("dmc", "dm-control workers"), ("mjx", "mjx (GPU physics + ray-traced frames)"),

@@ -31,9 +31,10 @@ tasks = [t for t in jax_4k if t in warp_4k]
 # session 18's Warp rates for the tasks with contacts ran with one world's contact buffer shared by all (session 58):
 # session 61's re-measure with the sized buffer replaces them; a rate still from the one-world buffer, or one in
 # which a world overflowed, is drawn as not valid
+contacts = {t for t in tasks if has_contacts(load_model(t))}
 resized = rows(R / "h100_20261222_s61" / "env_mjx.json", 4096)
-warp_4k.update({t: m for t, m in resized.items() if has_contacts(load_model(t))})
-invalid = {t for t in tasks if has_contacts(load_model(t)) and (t not in resized or resized[t]["overflow_worlds"])}
+warp_4k.update({t: m for t, m in resized.items() if t in contacts})
+invalid = {t for t in contacts if t not in resized or resized[t]["overflow_worlds"]}
 fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [1.6, 1]})
 x = range(len(tasks))
 a.bar([i - 0.2 for i in x], [jax_4k[t]["agent_steps_per_s"] / 1e3 for t in tasks], 0.4, label="MJX JAX physics")
