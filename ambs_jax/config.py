@@ -81,6 +81,9 @@ class LearnerConfig:
     target_update_every: int = 2
     representation_weight: float = 0.5  # official form: 0.5 * l(Theta) ...
     model_weight: float = 0.01  # ... + 0.01 * model loss, in one backward pass
+    representation_trunk_grad: bool = True
+    """the representation and model losses reach the conv trunk (the released code); False: their gradient stops
+    at the trunk's output, so only the Dense+LN head learns from them (a diagnosis variant)"""
 
     # --- augmentation --------------------------------------------------------------------------
     augment: bool = True
@@ -116,6 +119,14 @@ class LearnerConfig:
             v = getattr(self, name)
             if not v > 0.0:  # also catches nan
                 raise ValueError(f"{name}={v} must be > 0")
+        for name in ("adam_beta1", "alpha_beta1", "adam_beta2"):
+            v = getattr(self, name)
+            if not 0.0 <= v < 1.0:
+                raise ValueError(f"{name}={v} must lie in [0, 1)")
+        for name in ("representation_weight", "model_weight"):
+            v = getattr(self, name)
+            if not v >= 0.0:
+                raise ValueError(f"{name}={v} must be >= 0")
         for name in ("actor_update_every", "target_update_every", "reward_dim", "dynamics_dim", "hidden_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
@@ -165,6 +176,26 @@ def agent_config(agent: str = "ambs", ablations=(), **overrides) -> LearnerConfi
             kw["c_mode"] = "dbc"
     kw.update(overrides)
     return LearnerConfig(**kw).validate()
+
+
+# Optimiser presets (--preset): (RunConfig fields, LearnerConfig fields) set before any explicit flag.
+# "drq": DrQ's published settings (Yarats et al. 2021, its Table 1 hyperparameters): batch 512, Adam lr 1e-3 for
+# every network and the temperature, beta1 0.9 for the temperature too, tau 0.01 for the whole critic (encoder
+# included); with these settings this project's DrQ scored 346 +- 91 at 100K on cheetah_run (one seed).
+PRESETS = {
+    "paper": ({}, {}),
+    "drq": ({"batch_size": 512},
+            {"critic_lr": 1e-3, "encoder_lr": 1e-3, "model_lr": 1e-3, "actor_lr": 1e-3, "alpha_lr": 1e-3,
+             "alpha_beta1": 0.9, "critic_tau": 0.01, "encoder_tau": 0.01}),
+}
+
+
+def preset_fields(name: str) -> tuple[dict, dict]:
+    """(run fields, learner fields) of an optimiser preset; 'paper' is the AMBS paper's Table 3 (the defaults)."""
+    if name not in PRESETS:
+        raise ValueError(f"--preset {name!r} is not one of {', '.join(PRESETS)}")
+    run_kw, learner_kw = PRESETS[name]
+    return dict(run_kw), dict(learner_kw)
 
 
 def to_dict(cfg) -> dict:

@@ -205,6 +205,17 @@ def _freeze_trunk(grads):
     return {**grads, "encoder": {**enc, "trunk": jax.tree_util.tree_map(jnp.zeros_like, enc["trunk"])}}
 
 
+DIAG_SALT = 0xD1A6  # the diagnostics' key is folded from the augmentation key: the update's own streams stay as they were
+
+
+def _encoder_flow(source: str, grads, updates) -> dict:
+    """What one loss does to the encoder: the global norm of its gradient on the conv trunk and on the Dense+LN
+    head, and of the step its own Adam takes there (Adam rescales, so a loss's weight does not set its step)."""
+    norm = optax.global_norm
+    return {f"{source}_trunk_grad": norm(grads["trunk"]), f"{source}_head_grad": norm(grads["head"]),
+            f"{source}_trunk_step": norm(updates["trunk"]), f"{source}_head_step": norm(updates["head"])}
+
+
 def _soft(target, online, tau):
     """(1 - tau) target + tau online, written t + tau (o - t): exactly t where o == t (a frozen trunk's target
     stays bit-identical under any compiler; the two-product form is exact there only by luck of rounding)."""
@@ -241,6 +252,7 @@ def _update(state: TrainState, batch: Batch, schedule_step=None):
     if cfg.freeze_conv:
         grads = _freeze_trunk(grads)
     updates, critic_opt = critic_optimizer(cfg).update(grads, state.critic_opt, critic_params)
+    diag = _encoder_flow("critic", grads["encoder"], updates["encoder"])
     critic_params = optax.apply_updates(critic_params, updates)
     encoder, critic = critic_params["encoder"], {"q": critic_params["q"]}
 
@@ -257,6 +269,7 @@ def _update(state: TrainState, batch: Batch, schedule_step=None):
             grads = _freeze_trunk(grads)
         enc_updates, encoder_opt = encoder_optimizer(cfg).update(grads["encoder"], state.encoder_opt,
                                                                  rep_params["encoder"])
+        diag |= _encoder_flow("rep", grads["encoder"], enc_updates)
         new_enc = optax.apply_updates(rep_params["encoder"], enc_updates)
         encoder = {"trunk": new_enc["trunk"], "head": new_enc["head"], "eta": encoder["eta"]}
         model_updates, model_opt = model_optimizer(cfg).update(grads["model"], state.model_opt, state.model)
@@ -309,6 +322,9 @@ def _update(state: TrainState, batch: Batch, schedule_step=None):
         "batch_reward": jnp.mean(batch.reward),
         **{k: v for k, v in r_aux.items()},
         **actor_metrics,
+        **diag,
+        **losses.embedding_spread(c_aux["h"], cfg),
+        **losses.q_action_spread(nets, critic["q"], c_aux["z"], jax.random.fold_in(k_aug, DIAG_SALT)),
     }
     return new_state, metrics
 

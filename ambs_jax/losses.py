@@ -107,7 +107,8 @@ def critic_loss(critic_params, nets, cfg, obs_views, action, target):
     q = nets.critic.apply(critic_params["q"], z, jnp.tile(action, (v, 1)))  # (2, V * B)
     err = q - jnp.tile(target, v)[None]
     loss = 0.5 * jnp.sum(jnp.mean(jnp.square(err), axis=-1))
-    return loss, {"critic_loss": loss, "q1": jnp.mean(q[0]), "q2": jnp.mean(q[1]), "c": c}
+    return loss, {"critic_loss": loss, "q1": jnp.mean(q[0]), "q2": jnp.mean(q[1]), "c": c, "h": sg(h[:b]),
+                  "z": sg(z[:b])}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -136,7 +137,10 @@ def representation_loss(
     ld = cfg.latent_dim
 
     b = obs_views.shape[1]
-    conv, h = encode(nets, enc, _flat(obs_views))
+    conv = nets.trunk.apply(enc["trunk"], _flat(obs_views))
+    if not cfg.representation_trunk_grad:  # the diagnosis variant: these losses train the Dense+LN head only
+        conv = sg(conv)
+    h = nets.head.apply(enc["head"], conv)
     h1, h2 = h[:b], h[b:]
     if cfg.representation == "dbc":
         rep, aux = dbc_loss(model, nets, cfg, h1, perm, reward, action)
@@ -249,6 +253,29 @@ def model_loss(model_params, nets, cfg, latent, action, next_latent, reward, key
     loss = transition + reward_mse
     return loss, {"model_loss": loss, "transition_loss": transition, "reward_decoder_loss": reward_mse,
                   "model_sigma": jnp.mean(sigma)}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# diagnostics (metrics only: nothing here changes a parameter)
+# ----------------------------------------------------------------------------------------------------------
+def embedding_spread(h, cfg):
+    """How much the embedding varies across the batch: the std over states of each dimension, averaged over
+    dimensions, per part of a split embedding (phi_r, phi_d) or of the whole one. Near 0: collapse."""
+    std = jnp.std(h, axis=0)
+    if not cfg.split_embedding:
+        return {"emb_batch_std": jnp.mean(std)}
+    return {"phi_r_batch_std": jnp.mean(std[:cfg.reward_dim]), "phi_d_batch_std": jnp.mean(std[cfg.reward_dim:])}
+
+
+def q_action_spread(nets, q_params, z, key, n_actions: int = 8):
+    """min(Q1, Q2) at `n_actions` uniform random actions per state: its std over the actions, averaged over the
+    states of z (B, D), and its std over the states (at the same actions), for comparison. A critic that cannot
+    tell actions apart at a state gives the actor nothing to follow."""
+    b = z.shape[0]
+    a = jax.random.uniform(key, (n_actions, b, nets.actor.action_dim), jnp.float32, -1.0, 1.0)
+    zz = jnp.broadcast_to(z[None], (n_actions,) + z.shape).reshape(n_actions * b, -1)
+    q = jnp.min(nets.critic.apply(q_params, zz, a.reshape(n_actions * b, -1)), axis=0).reshape(n_actions, b)
+    return {"q_action_std": jnp.mean(jnp.std(q, axis=0)), "q_state_std": jnp.mean(jnp.std(q, axis=1))}
 
 
 # ----------------------------------------------------------------------------------------------------------

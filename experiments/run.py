@@ -20,7 +20,7 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ambs_jax.config import ENV_BACKENDS, MJX_PHYSICS_CHOICES, RunConfig
+    from ambs_jax.config import ENV_BACKENDS, MJX_PHYSICS_CHOICES, PRESETS, RunConfig
 
     d = RunConfig()
     p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
@@ -78,6 +78,24 @@ def build_parser() -> argparse.ArgumentParser:
     a("--alpha-lr", type=float, metavar="LR",
       help="learning rate of the temperature (log alpha) (default 1e-4, the paper's Table 3; DrQ's is 1e-3)")
     a("--init-temperature", type=float, metavar="ALPHA", help="initial temperature alpha (default 0.1, the paper's)")
+    a("--preset", choices=list(PRESETS),
+      help="optimiser settings, applied before the flags below: paper (default: the AMBS paper's Table 3, batch "
+           "128, lr 5e-4, alpha lr 1e-4 with beta1 0.5, encoder tau 0.05) | drq (DrQ's published: batch 512, lr "
+           "1e-3 for every network and alpha, beta1 0.9, tau 0.01 for the whole critic)")
+    a("--lr", type=float, metavar="LR",
+      help="Adam learning rate of every network: critic, encoder (its representation optimiser too), actor, "
+           "meta-learners and model (default 5e-4); the temperature keeps --alpha-lr")
+    a("--alpha-beta1", type=float, metavar="B1", help="Adam beta1 of the temperature (default 0.5; DrQ's 0.9)")
+    a("--critic-tau", type=float, metavar="TAU", help="soft-target rate of the Q heads (default 0.01)")
+    a("--encoder-tau", type=float, metavar="TAU",
+      help="soft-target rate of the critic's encoder: trunk, head and eta (default 0.05; DrQ's 0.01)")
+    a("--representation-weight", type=float, metavar="W",
+      help="weight of l(Theta), the meta-learner loss, in the representation step (default 0.5; 0 with "
+           "--model-weight 0: no representation gradient at all, split embedding and c kept)")
+    a("--model-weight", type=float, metavar="W", help="weight of the dynamics-model loss (default 0.01)")
+    a("--no-representation-trunk-grad", dest="representation_trunk_grad", action="store_false",
+      help="stop the representation and model losses' gradient at the conv trunk's output (they train the "
+           "Dense+LN head only; the critic alone trains the trunk)")
     a("--batch-size", type=int, help=f"batch size (default {d.batch_size})")
     a("--capacity", type=int, help=f"replay capacity in transitions (default {d.capacity:,}; capped at the run's "
                                    "agent steps)")
@@ -138,8 +156,11 @@ def set_compile_cache(choice: str | None) -> str | None:
     return path
 
 
-LEARNER_FLAGS = {"loss_form", "freeze_conv", "conv_dtype", "alpha_lr", "init_temperature"}
+LEARNER_FLAGS = {"loss_form", "freeze_conv", "conv_dtype", "alpha_lr", "init_temperature", "alpha_beta1",
+                 "critic_tau", "encoder_tau", "representation_weight", "model_weight", "representation_trunk_grad"}
+LR_FIELDS = ("critic_lr", "encoder_lr", "model_lr", "actor_lr")  # what --lr sets
 PRESET_FLAGS = {"agent", "ablation"}
+OPTIM_FLAGS = {"preset", "lr"}
 SESSION_FLAGS = {"resume", "progress", "stop_after", "seeds", "env_workers", "shard_seeds", "seed_update",
                  "compile_cache"}
 
@@ -158,11 +179,16 @@ def parse_seeds(text: str) -> int | list[int]:
 
 
 def config_from_args(ns: dict, base=None):
-    from ambs_jax.config import RunConfig, agent_config
+    """The RunConfig of parsed flags `ns` on top of `base` (default RunConfig()): the agent preset first, then
+    the optimiser preset (--preset), then --lr, then every other flag."""
+    from ambs_jax.config import RunConfig, agent_config, preset_fields
 
     base = base or RunConfig()
-    run_kw = {k: v for k, v in ns.items() if k not in LEARNER_FLAGS | SESSION_FLAGS | PRESET_FLAGS}
-    learner_kw = {k: v for k, v in ns.items() if k in LEARNER_FLAGS}
+    run_kw, learner_kw = preset_fields(ns["preset"]) if "preset" in ns else ({}, {})
+    if "lr" in ns:
+        learner_kw.update({f: ns["lr"] for f in LR_FIELDS})
+    run_kw.update({k: v for k, v in ns.items() if k not in LEARNER_FLAGS | SESSION_FLAGS | PRESET_FLAGS | OPTIM_FLAGS})
+    learner_kw.update({k: v for k, v in ns.items() if k in LEARNER_FLAGS})
     if PRESET_FLAGS & set(ns):
         agent = ns.get("agent", base.learner.agent)
         abl = tuple(ns.get("ablation", base.learner.ablations))
