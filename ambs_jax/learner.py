@@ -211,7 +211,9 @@ DIAG_SALT = 0xD1A6  # the diagnostics' key is folded from the augmentation key: 
 def _encoder_flow(source: str, grads, updates) -> dict:
     """What one loss does to the encoder: the global norm of its gradient on the conv trunk and on the Dense+LN
     head, and of the step its own Adam takes there (Adam rescales, so a loss's weight does not set its step)."""
-    norm = optax.global_norm
+    def norm(tree):
+        return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)))
+
     return {f"{source}_trunk_grad": norm(grads["trunk"]), f"{source}_head_grad": norm(grads["head"]),
             f"{source}_trunk_step": norm(updates["trunk"]), f"{source}_head_step": norm(updates["head"])}
 
