@@ -28,6 +28,8 @@ VARIANTS = {  # name: (label, colour)
     "no_c": ("AMBS w/o c", "tab:brown"),
     "rep0": ("AMBS, representation weight 0", "tab:green"),
     "rep_head": ("AMBS, representation loss not into the trunk", "tab:blue"),
+    "model0": ("AMBS, model loss weighted 0 (16K run)", "tab:purple"),
+    "meta0": ("AMBS, meta-learner loss weighted 0 (16K run)", "tab:pink"),
     "drq": ("DrQ (same settings)", "black"),
 }
 PANELS = [  # (title, columns averaged into one value, log scale)
