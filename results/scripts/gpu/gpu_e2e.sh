@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# End to end with N seeds in one process (issue 11): cheetah_run on the given backends (mjx; dmc = dm-control
+# worker processes), same card and call. 8,000 env steps each (one seed-phase episode, one with the catch-up
+# updates, then steady-state episodes, whose median frame rate timing.json reports). mjx needs the
+# mjx set-up (two calls: scripts/gpu/pack_site.sh). usage: bash results/scripts/gpu/gpu_e2e.sh SEEDS LIMIT_S_PER_RUN "mjx dmc"
+set -u
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name --format=csv,noheader; date -u
+seeds=${1:-10}; lim=${2:-270}
+mkdir -p /tmp/runs
+for b in ${3:-mjx dmc}; do
+  name=e2e${seeds}_$b
+  # TERM at the limit (the run checkpoints and writes timing.json); KILL 15 s later if a compile still holds it,
+  # so a call ends within LIMIT_S + ~50 s (those 15 s, then ~35 s for the site set-up and the tarball)
+  timeout -s TERM -k 15 "$lim" python -m experiments.run --task cheetah_run --seeds "$seeds" --env-backend $b \
+    --env-steps 8000 --seed-steps 250 --eval-every 0 --eval-episodes 1 --checkpoint-every 0 --no-save-replay \
+    --no-video --log-dir /tmp/runs --run-name $name --no-progress 2>&1 | grep -v absl | tee /tmp/runs/$name.log \
+    | tail -4
+  # the pool warns once per kind of world when Warp dropped contacts (a one-world buffer did until session 58)
+  echo "[e2e] $b: $(grep -ci overflow /tmp/runs/$name.log) console lines name an overflow"
+  if [ "$seeds" = 1 ]; then dirs=/tmp/runs/$name; else dirs=$(ls -d /tmp/runs/$name/seed*); fi
+  # one tarball a backend: a call brings back at most 8 files, and 10 seeds have 20 (session 56 got 4 seeds' files)
+  [ -d "/tmp/runs/$name" ] && (cd /tmp/runs && tar czf "$OUT/$name.tgz" --exclude=checkpoints --exclude=tb \
+    --exclude=videos "$name")
+  python - "$(echo $dirs | cut -d' ' -f1)/timing.json" "$b" <<'PY'
+import json, sys
+from pathlib import Path
+p = Path(sys.argv[1])
+if p.exists():
+    t = json.loads(p.read_text()); s = t["steady_state"]
+    print(f"[e2e] {sys.argv[2]} x{t['n_seeds']}: {s['env_frames_per_s_all_seeds']} frames/s all seeds; env "
+          f"{s['env_ms_per_agent_step']} ms, learner {s['learner_wait_ms_per_agent_step']} ms per agent step; "
+          f"wall {t['wall_s']:.0f} s; {t['agent_steps']} agent steps, {s['episodes']} steady episodes"
+          + (f"; {t['physics']} physics, Warp overflow (seed 0) {t['warp_overflow']}" if "physics" in t else ""))
+else:
+    print(f"[e2e] {sys.argv[2]}: no timing.json (cut by the limit before the training loop began)")
+PY
+done
