@@ -20,13 +20,23 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ambs_jax.config import ENV_BACKENDS, MJX_PHYSICS_CHOICES, PRESETS, RunConfig
+    from ambs_jax.config import RunConfig
 
     d = RunConfig()
     p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 argument_default=argparse.SUPPRESS)
-    a = p.add_argument
+    groups = ((_task_flags, "task and environment"), (_agent_flags, "agent, ablations and losses"),
+              (_optimiser_flags, "optimiser settings"), (_run_flags, "budgets, logs and backgrounds"),
+              (_session_flags, "this process: resume, stops, progress, compile cache"))
+    for add, title in groups:
+        add(p.add_argument_group(title).add_argument, d)
+    return p
+
+
+def _task_flags(a, d) -> None:
+    from ambs_jax.config import ENV_BACKENDS, MJX_PHYSICS_CHOICES
+
     a("--task", help=f"dm-control task as domain_task, e.g. cheetah_run (default {d.task}); 'synthetic' is a "
                      "tiny pixel task without rendering, for smoke tests")
     a("--seed", type=int, help=f"random seed (default {d.seed})")
@@ -59,6 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
       help="step each seed's environments in its own worker process (auto: on for several dm-control seeds)")
     a("--env-steps", type=int, help=f"total ENVIRONMENT steps (default {d.env_steps:,})")
     a("--action-repeat", type=int, help="override the task's action repeat (default: the task preset)")
+
+
+def _agent_flags(a, d) -> None:
     a("--agent", choices=["ambs", "sac", "drq", "dbc", "dbc_drq"],
       help="ambs (default) | sac (pixels, no aug, no representation loss) | drq (augmented critic) | dbc "
            "(L1 bisimulation, no aug) | dbc_drq (DBC + DrQ's critic)")
@@ -78,6 +91,11 @@ def build_parser() -> argparse.ArgumentParser:
     a("--alpha-lr", type=float, metavar="LR",
       help="learning rate of the temperature (log alpha) (default 1e-4, the paper's Table 3; DrQ's is 1e-3)")
     a("--init-temperature", type=float, metavar="ALPHA", help="initial temperature alpha (default 0.1, the paper's)")
+
+
+def _optimiser_flags(a, d) -> None:
+    from ambs_jax.config import PRESETS
+
     a("--preset", choices=list(PRESETS),
       help="optimiser settings, applied before the flags below: paper (default: the AMBS paper's Table 3, batch "
            "128, lr 5e-4, alpha lr 1e-4 with beta1 0.5, encoder tau 0.05) | drq (DrQ's published: batch 512, lr "
@@ -96,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     a("--no-representation-trunk-grad", dest="representation_trunk_grad", action="store_false",
       help="stop the representation and model losses' gradient at the conv trunk's output (they train the "
            "Dense+LN head only; the critic alone trains the trunk)")
+
+
+def _run_flags(a, d) -> None:
     a("--batch-size", type=int, help=f"batch size (default {d.batch_size})")
     a("--capacity", type=int, help=f"replay capacity in transitions (default {d.capacity:,}; capped at the run's "
                                    "agent steps)")
@@ -121,6 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
                                        "held-out set of the training source)")
     a("--allow-background-overlap", dest="allow_background_overlap", action="store_true",
       help="permit evaluation clips that are also training clips")
+
+
+def _session_flags(a, d) -> None:
     a("--resume", metavar="RUN_DIR", nargs="+",
       help="continue the run in RUN_DIR from its latest checkpoint (same config; --env-steps may be raised); a "
            "multi-seed group directory or several run directories continue together in one process")
@@ -131,7 +155,6 @@ def build_parser() -> argparse.ArgumentParser:
       help="keep XLA's compiled programs in DIR, so a later run of the same shapes (a resume, another seed, the "
            "next chunk of a long run) skips compiling: 20-120 s on a GPU (default: $JAX_COMPILATION_CACHE_DIR, "
            f"else {DEFAULT_COMPILE_CACHE}; 'off': compile every time)")
-    return p
 
 
 DEFAULT_COMPILE_CACHE = "~/.cache/ambs_jax/xla"
