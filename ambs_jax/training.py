@@ -1,4 +1,4 @@
-"""The host-side training loop (SPEC §4): seed steps, catch-up updates, one update per agent step,
+"""The host-side training loop (docs/SPEC.md §4): seed steps, catch-up updates, one update per agent step,
 evaluation, logging, checkpoints, resume. No maths here: the learner and the replay are jitted pure functions.
 
 Per agent step the host (1) gets the action (the policy's jitted `act`, or uniform noise in the seed phase),
@@ -17,6 +17,7 @@ amount of data.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -354,8 +355,18 @@ def make_run_dirs(cfgs) -> list[Path]:
         if (d / "config.json").exists():
             raise FileExistsError(f"run directory {d} already holds a run: pass --resume {d} to continue it, "
                                   f"or another --run-name")
+    made = []
     for d in dirs:
-        d.mkdir(parents=True, exist_ok=True)
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            for m in made:
+                _remove_empty_dirs(m, stop_at=Path(cfgs[0].log_dir))
+            root = Path(cfgs[0].log_dir)
+            raise ValueError(f"--log-dir {root}: cannot create the run directory {d} "
+                             f"({e.strerror or type(e).__name__}{f': {e.filename}' if e.filename else ''}); "
+                             f"give a --log-dir you can write to") from None
+        made.append(d)
     return dirs
 
 
@@ -442,6 +453,48 @@ def _resume_configs(cfg: RunConfig, dirs: list[Path]) -> list[RunConfig]:
             raise ResumeError(f"{d}: {e}") from None
         cfgs.append(want)
     return cfgs
+
+
+def check_resume_budget(env_steps: int, done_agent_steps: int, spa: int, where) -> None:
+    """Refuse to resume a run with a budget below what it has already done."""
+    done = done_agent_steps * spa
+    if env_steps < done:
+        raise ResumeError(f"--env-steps {env_steps:,} is below what {where} has already done: {done:,} env steps "
+                          f"(agent step {done_agent_steps:,}, its latest checkpoint); pass --env-steps {done} or "
+                          f"more, or leave it out to keep the run's budget")
+
+
+@contextlib.contextmanager
+def _released_on_error(pool, ckpts):
+    """Close the env pool and the checkpointers if the body raises (a refused resume leaves no workers)."""
+    try:
+        yield
+    except BaseException:
+        pool.close()
+        for ck in ckpts:
+            ck.close()
+        raise
+
+
+def restore_seeds(ckpts, state, buffer, placement, pool, np_rngs, last_eval, save_replay: bool):
+    """Each seed's latest checkpoint into the stacked `state` / `buffer`, its env RNGs into `pool`, its host RNG
+    into `np_rngs` and its last eval return into `last_eval` -> (state, buffer, loop of seed 0, whether every
+    checkpoint held a replay)."""
+    restored_all, loop = True, None
+    for k, ck in enumerate(ckpts):
+        s_k, loop_k, r_k = ck.restore(seed_abstract(state, placement),
+                                     seed_abstract(buffer, placement) if save_replay else None)
+        state = put_seed(state, k, s_k)
+        if r_k is not None:
+            buffer = put_seed(buffer, k, r_k)
+        restored_all &= r_k is not None
+        pool.set_rng_state(k, (loop_k["env_rng"], loop_k["eval_rng"]))
+        np_rngs[k].bit_generator.state = loop_k["np_rng"]
+        last_eval[k] = loop_k.get("last_eval_return")
+        if k == 0:
+            loop = {key: v for key, v in loop_k.items() if key not in PER_SEED_LOOP_KEYS}
+        del s_k, r_k
+    return state, buffer, loop, restored_all
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -541,10 +594,10 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     total_agent_steps = math.ceil(cfg.env_steps / spa)
     # the buffer never holds more than the run's transitions; a resumed (possibly extended) run keeps its size
     capacity = replay_capacity or min(cfg.capacity, total_agent_steps * W + 1)
-    for d, c in zip(dirs, cfgs):
-        (d / "config.json").write_text(json.dumps(
-            {"ambs_jax_version": ambs_jax.__version__, "replay_capacity": capacity, "run": to_dict(c)}, indent=2))
     where = dirs[0] if n == 1 else dirs[0].parent
+    if resume is not None and latest[0] is not None:  # refused before config.json changes
+        with _released_on_error(pool, ckpts):
+            check_resume_budget(cfg.env_steps, latest[0], spa, where)
     say(f"[run] {cfg.task}: action repeat {ar}, {cfg.env_steps:,} env steps = {total_agent_steps:,} agent steps"
         + (f" of {W} worlds per seed, {per_step} updates each" if W > 1 else "")
         + (f", {n} seeds {[c.seed for c in cfgs]}" if n > 1 else "")
@@ -577,20 +630,9 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
             "next_checkpoint": cfg.checkpoint_every if cfg.checkpoint_every else NEVER,
             "mid_episode": False, "wall_time": 0.0}
     if resume is not None and latest[0] is not None:
-        restored_all = True
-        for k, ck in enumerate(ckpts):
-            s_k, loop_k, r_k = ck.restore(seed_abstract(state, placement),
-                                         seed_abstract(buffer, placement) if cfg.save_replay else None)
-            state = put_seed(state, k, s_k)
-            if r_k is not None:
-                buffer = put_seed(buffer, k, r_k)
-            restored_all &= r_k is not None
-            pool.set_rng_state(k, (loop_k["env_rng"], loop_k["eval_rng"]))
-            np_rngs[k].bit_generator.state = loop_k["np_rng"]
-            last_eval[k] = loop_k.get("last_eval_return")
-            if k == 0:
-                loop = {key: v for key, v in loop_k.items() if key not in PER_SEED_LOOP_KEYS}
-            del s_k, r_k
+        with _released_on_error(pool, ckpts):  # a damaged checkpoint is refused before config.json changes
+            state, buffer, loop, restored_all = restore_seeds(ckpts, state, buffer, placement, pool, np_rngs,
+                                                              last_eval, cfg.save_replay)
         if not restored_all:
             say("[run] checkpoint holds no replay: refilling it with seed_steps random actions before learning")
             loop["refill_until"] = loop["agent_step"] + seed_agent_steps
@@ -599,6 +641,9 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                                                         if loop.get("mid_episode") else ""))
     elif resume is not None:
         say(f"[run] {where} has no complete checkpoint yet: starting from scratch")
+    for d, c in zip(dirs, cfgs):  # only now: every input, the checkpoints included, has been read and checked
+        (d / "config.json").write_text(json.dumps(
+            {"ambs_jax_version": ambs_jax.__version__, "replay_capacity": capacity, "run": to_dict(c)}, indent=2))
     resumed_env_step = loop["agent_step"] * spa if resume is not None else None
 
     fields_train = ["env_step", "agent_step", "episode", "episode_return", "fps", "env_ms", "learner_ms",
@@ -825,7 +870,7 @@ def split_checkpoint_path(source) -> tuple[Path, int | None]:
 
 def load_conv_trunk(state, source) -> "learner.TrainState":
     """Copy the conv trunk of another run's checkpoint (run dir or <run>/checkpoints/<step>) into `state`'s
-    online and target encoders (transfer, SPEC §6)."""
+    online and target encoders (transfer, docs/SPEC.md §6)."""
     path, step = split_checkpoint_path(source)
     src_cfg = load_run_config(path)
     template = learner.create(src_cfg.learner, state.obs_shape, state.action_dim, jax.random.PRNGKey(0))

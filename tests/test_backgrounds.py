@@ -1,4 +1,4 @@
-"""Tests for ambs_jax.envs.backgrounds (SPEC section 5).
+"""Tests for ambs_jax.envs.backgrounds (docs/SPEC.md §5).
 
 Few rendered frames (software EGL is slow): about ten in all.
 """
@@ -363,8 +363,10 @@ def test_overlap_is_an_error_unless_allowed(tmp_path):
     assert len(tr.clips) == len(ev.clips) == 3
     tr, ev = make_backgrounds("video", str(tmp_path / "a.mp4"), str(tmp_path / "[bc].mp4"))
     assert len(ev.clips) == 2
-    with pytest.raises(ValueError, match="eval_source is required"):
+    with pytest.raises(BackgroundSourceError, match="--eval-background-source is required"):
         make_backgrounds("video", str(tmp_path / "*.mp4"))
+    with pytest.raises(BackgroundSourceError, match="matched no files"):  # the training source is checked first
+        make_backgrounds("video", str(tmp_path / "none" / "*.mp4"))
     root = _write_davis(tmp_path / "DAVIS", train=("aa", "bb"), val=("bb", "cc"))
     with pytest.raises(BackgroundOverlapError, match="bb"):
         make_backgrounds("davis", str(root))

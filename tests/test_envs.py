@@ -19,6 +19,7 @@ from ambs_jax.envs import (
     make_env,
     valid_tasks,
 )
+from ambs_jax.envs import dmc
 from ambs_jax.envs.dmc import map_action_to_bounds, split_task_name
 
 
@@ -202,7 +203,60 @@ def test_gl_backend_failure_is_helpful(monkeypatch):
 
 def test_gl_backend_respects_preset(monkeypatch):
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    monkeypatch.setattr(dmc, "_library_loads", lambda name: True)  # whether or not this machine has libOSMesa
     assert ensure_gl_backend(candidates=("nonexistent_backend",)) == "osmesa"
+
+
+def test_preset_gl_backend_without_its_library_is_one_line(monkeypatch, tmp_path, capsys):
+    """MUJOCO_GL=osmesa without libOSMesa: one line naming the package or MUJOCO_GL=egl, not PyOpenGL's
+    NullFunctionError at the first render; nothing left in --log-dir."""
+    from experiments import run
+
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    monkeypatch.setattr(dmc, "_library_loads", lambda name: name != "OSMesa")  # libOSMesa not installed
+    with pytest.raises(GLBackendError) as info:
+        ensure_gl_backend()
+    msg = str(info.value)
+    assert msg.startswith("MUJOCO_GL=osmesa needs the libOSMesa library") and "\n" not in msg, msg
+    assert "apt-get install libosmesa6" in msg and "MUJOCO_GL=egl" in msg, msg
+    assert run.main(["--task", "cheetah_run", "--env-steps", "100", "--log-dir", str(tmp_path), "--no-progress",
+                     "--compile-cache", "off"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: {msg}\n", err
+    assert not any(tmp_path.iterdir())
+    monkeypatch.setenv("MUJOCO_GL", "egl")  # the other way round: libEGL missing names its package
+    monkeypatch.setattr(dmc, "_library_loads", lambda name: name != "EGL")
+    with pytest.raises(GLBackendError, match=r"apt-get install libegl1\), or set MUJOCO_GL=osmesa"):
+        ensure_gl_backend()
+
+
+def test_library_check_finds_a_library_that_exists():
+    assert dmc._library_loads("c") and not dmc._library_loads("surely_not_a_library_ambs_jax")
+
+
+def test_renderer_gl_failure_is_one_line(cheetah, monkeypatch):
+    """An OpenGL error creating the renderer (PyOpenGL's NullFunctionError, say) becomes one GLBackendError."""
+    import mujoco
+
+    class NullFunctionError(Exception):
+        pass
+
+    NullFunctionError.__module__ = "OpenGL.error"
+
+    def broken(*a, **k):
+        raise NullFunctionError("Attempt to call an undefined function OSMesaCreateContextExt\nmore")
+
+    monkeypatch.setattr(mujoco, "Renderer", broken)
+    with pytest.raises(GLBackendError) as info:
+        cheetah.render(17)  # a size not rendered before: a new renderer
+    msg = str(info.value)
+    assert "MuJoCo cannot create an OpenGL renderer (NullFunctionError: Attempt to call" in msg and "\n" not in msg
+    def too_big(*a, **k):
+        raise ValueError("size too big")
+
+    monkeypatch.setattr(mujoco, "Renderer", too_big)
+    with pytest.raises(ValueError, match="size too big"):  # not a GL problem: left as it is
+        cheetah.render(18)
 
 
 # ---------------------------------------------------------------- synthetic

@@ -369,9 +369,6 @@ def test_background_source_without_frames_is_refused(tmp_path, capsys):
                             "--eval-background-source", "/nonexistent/*.mp4"]) == 2
     err = capsys.readouterr().err
     assert "matched no files" in err and "/nonexistent" in err, err
-    # a custom source with no held-out set named: says what to pass
-    assert run.main(base + ["--background-source", "/nonexistent/*.mp4"]) == 2
-    assert "eval_source is required" in capsys.readouterr().err
     # a folder of frames that holds no frames
     empty = tmp_path / "frames"
     empty.mkdir()
@@ -381,6 +378,138 @@ def test_background_source_without_frames_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: ") and str(empty) in err, err
     assert [p.name for p in tmp_path.iterdir()] == ["frames"]  # refused runs leave no run directories
+
+
+def test_missing_eval_background_source_names_the_flag_after_the_training_source(tmp_path, capsys):
+    """A glob of training clips without held-out ones: the error names --eval-background-source, and comes only
+    once the training glob itself has been checked (a glob matching nothing is named as such first)."""
+    base = ["--task", "cheetah_run", "--background", "video", "--env-steps", "100", "--log-dir", str(tmp_path / "runs"),
+            "--no-progress", "--no-video", "--compile-cache", "off"]
+    assert run.main(base + ["--background-source", str(tmp_path / "nonexistent" / "*.mp4")]) == 2
+    err = capsys.readouterr().err
+    assert "matched no files" in err and "--eval-background-source" not in err, err
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    for name in ("a", "b"):
+        (clips / f"{name}.mp4").write_bytes(b"")  # listed, never decoded: the refusal comes first
+    assert run.main(base + ["--background-source", str(clips / "*.mp4")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --eval-background-source is required with --background-source") and \
+        str(clips / "*.mp4") in err and "2 training clips" in err, err
+    assert err.count("\n") == 1 and "eval_source is required" not in err, err
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
+def test_log_dir_that_cannot_be_created_is_one_line_naming_the_flag(tmp_path, capsys, monkeypatch):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    argv = ["--task", "synthetic", "--no-progress", "--compile-cache", "off"]
+    assert run.main(argv + ["--log-dir", str(blocker / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --log-dir {blocker / 'runs'}: cannot create the run directory") and \
+        err.count("\n") == 1 and "give a --log-dir you can write to" in err, err
+    # a read-only --log-dir (emulated: these tests may run as root, whom permissions do not stop)
+    real_mkdir = Path.mkdir
+
+    def read_only_mkdir(self, *a, **k):
+        if tmp_path / "ro" in (self, *self.parents):
+            raise PermissionError(13, "Permission denied", str(self))
+        return real_mkdir(self, *a, **k)
+
+    monkeypatch.setattr(Path, "mkdir", read_only_mkdir)
+    assert run.main(argv + ["--log-dir", str(tmp_path / "ro"), "--run-name", "r"]) == 2
+    err = capsys.readouterr().err
+    ro = tmp_path / "ro"
+    assert err.startswith(f"error: --log-dir {ro}: cannot create the run directory {ro / 'r'}"), err
+    assert "Permission denied" in err and err.count("\n") == 1 and "Traceback" not in err, err
+
+
+@pytest.fixture(scope="module")
+def stopped_run(tmp_path_factory):
+    """A run stopped at env step 80 (--stop-after) with its checkpoints at agent steps 20 and 40, in the seed
+    phase: nothing compiled. Tests damage copies of it."""
+    tmp = tmp_path_factory.mktemp("stopped")
+    cfg = tiny(tmp, checkpoint_every=40)
+    d = training.train(cfg, progress=False, quiet=True, stop_after=80)
+    assert complete_steps(d) == [20, 40]
+    return d
+
+
+def _copy_run(src: Path, tmp_path: Path) -> Path:
+    import shutil
+
+    dst = tmp_path / "r"
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _largest_file(d: Path) -> Path:
+    return max((p for p in d.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+def _truncate(p: Path) -> None:
+    os.truncate(p, p.stat().st_size // 2)
+
+
+DAMAGES = {  # name -> (what it does to checkpoint 40, what the error must say)
+    "truncated_data": (lambda s: _truncate(_largest_file(s / "state")), "is truncated"),
+    "truncated_replay": (lambda s: _truncate(_largest_file(s / "replay" / "ocdbt.process_0")), "is truncated"),
+    "deleted_metadata": (lambda s: (s / "state" / "_METADATA").unlink(), "is missing its metadata"),
+    "truncated_loop": (lambda s: _truncate(s / "loop" / "metadata"), "is truncated"),
+}
+
+
+@pytest.mark.parametrize("damage", list(DAMAGES))
+def test_resume_refuses_a_damaged_checkpoint_before_writing(stopped_run, tmp_path, capsys, damage):
+    """One line naming the checkpoint, what is wrong and the way on; config.json untouched; following the way on
+    (moving the damaged step aside) resumes from the previous checkpoint."""
+    d = _copy_run(stopped_run, tmp_path)
+    step_dir = d / "checkpoints" / "40"
+    harm, says = DAMAGES[damage]
+    harm(step_dir)
+    config_before = (d / "config.json").read_bytes()
+    argv = ["--resume", str(d), "--env-steps", "120", "--no-progress"]
+    assert run.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: checkpoint {step_dir} {says}") and err.count("\n") == 1, err
+    assert "Traceback" not in err and "parameter shapes" not in err, err
+    assert "previous checkpoint (step 20)" in err and f"mv {step_dir} " in err and "start afresh" in err, err
+    assert (d / "config.json").read_bytes() == config_before  # nothing written before the inputs are checked
+    moved = Path(err.split(f"mv {step_dir} ")[1].split(")")[0])
+    assert moved.parent == d
+    step_dir.rename(moved)  # the fix the message gives
+    assert run.main(["--resume", str(d), "--stop-after", "80", "--no-progress"]) == 0
+    _, _, loop = restore_final(d, tiny(tmp_path))
+    assert loop["agent_step"] == 40 and complete_steps(d) == [20, 40]
+    assert "resumed from" in capsys.readouterr().out
+
+
+def test_resume_refuses_a_budget_below_the_steps_done(stopped_run, tmp_path, capsys):
+    d = _copy_run(stopped_run, tmp_path)
+    config_before = (d / "config.json").read_bytes()
+    assert run.main(["--resume", str(d), "--env-steps", "60", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --env-steps 60 is below what {d} has already done: 80 env steps (agent step 40")
+    assert "pass --env-steps 80 or more" in err and err.count("\n") == 1, err
+    assert (d / "config.json").read_bytes() == config_before
+    # the budget it has done exactly is fine (the run just finishes: final eval and checkpoint)
+    assert run.main(["--resume", str(d), "--env-steps", "80", "--no-progress"]) == 0
+    assert json.loads((d / "config.json").read_text())["run"]["env_steps"] == 80
+
+
+def test_damaged_checkpoint_without_an_earlier_one_says_start_afresh(tmp_path):
+    ck = Checkpointer(tmp_path / "ck")
+    state = {"w": jnp.arange(4.0)}
+    ck.save(1, state, {"agent_step": 1})
+    ck.close()
+    (tmp_path / "ck" / "1" / "state" / "_METADATA").unlink()
+    ck = Checkpointer(tmp_path / "ck")
+    with pytest.raises(CheckpointError) as info:
+        ck.restore(state)
+    ck.close()
+    msg = str(info.value)
+    assert msg.startswith(f"checkpoint {tmp_path / 'ck' / '1'} is missing its metadata") and "\n" not in msg, msg
+    assert "no earlier checkpoint is kept: start afresh" in msg, msg
 
 
 def test_signal_during_the_catch_up_is_honoured_and_resume_finishes_it(tmp_path, monkeypatch):

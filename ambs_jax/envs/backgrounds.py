@@ -1,4 +1,4 @@
-"""Natural-video background distractions for the pixel tasks (SPEC section 5).
+"""Natural-video background distractions for the pixel tasks (docs/SPEC.md §5).
 
 Two modes, both host-side NumPy/MuJoCo code used through ``DMCEnv(background=...)``:
 
@@ -820,16 +820,18 @@ def make_backgrounds(mode: str | None, train_source=None, eval_source=_SAME, see
         raise ValueError(f"background mode must be one of {BACKGROUND_MODES}, got {mode!r}")
     if mode == "none":
         return None, None
+    tr_clips = resolve_source(train_source, "train", train_videos)  # a bad training source is named first
     if eval_source is _SAME:
         if train_source is None or (isinstance(train_source, (str, os.PathLike))
                                     and Path(os.path.expanduser(os.fspath(train_source))).is_dir()):
             eval_source = train_source
         else:
-            raise ValueError(
-                f"eval_source is required for the background source {train_source!r} (e.g. the Kinetics "
-                "'.../val/driving_car/*.mp4' glob for a '.../train/driving_car/*.mp4' training glob)"
+            raise BackgroundSourceError(
+                f"--eval-background-source is required with --background-source {train_source!r} "
+                f"({len(tr_clips)} training clip{'s' if len(tr_clips) != 1 else ''}): give held-out clips, e.g. "
+                "the Kinetics '.../val/driving_car/*.mp4' glob for a '.../train/driving_car/*.mp4' training glob "
+                "(in Python: make_backgrounds(..., eval_source=...))"
             )
-    tr_clips = resolve_source(train_source, "train", train_videos)
     ev_clips = resolve_source(eval_source, "eval", eval_videos)
     check_disjoint(tr_clips, ev_clips, allow_overlap)
     train = make_background(mode, "train", tr_clips, seed, **kw)

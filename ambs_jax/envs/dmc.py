@@ -19,6 +19,7 @@ that, and this module imports ``mujoco`` and ``dm_control`` lazily, after it.
 
 from __future__ import annotations
 
+import ctypes
 import difflib
 import math
 import os
@@ -111,10 +112,53 @@ def _set_backend_env(backend: str) -> None:
         os.environ["PYOPENGL_PLATFORM"] = backend
 
 
+# MUJOCO_GL backend -> (the library PyOpenGL loads for it, the Debian/Ubuntu package that installs it, the other
+# backend to suggest)
+_GL_LIBRARIES = {"osmesa": ("OSMesa", "libosmesa6", "egl"), "egl": ("EGL", "libegl1", "osmesa")}
+
+
+def _library_loads(name: str) -> bool:
+    """Whether lib<name>.so (or a versioned lib<name>.so.N) loads, the names PyOpenGL's loader tries."""
+    base = f"lib{name}.so"
+    for filename in [base] + [f"{base}.{i}" for i in range(9, -1, -1)]:
+        try:
+            ctypes.CDLL(filename)
+            return True
+        except OSError:
+            continue
+    return False
+
+
+def check_gl_library(backend: str) -> None:
+    """Raise a one-line `GLBackendError` if ``MUJOCO_GL=backend`` needs a library that cannot be loaded
+    (otherwise the first render fails deep in PyOpenGL with a NullFunctionError)."""
+    if backend not in _GL_LIBRARIES or not sys.platform.startswith("linux"):
+        return
+    lib, package, other = _GL_LIBRARIES[backend]
+    if not _library_loads(lib):
+        raise GLBackendError(
+            f"MUJOCO_GL={backend} needs the lib{lib} library, which is not installed (or not on the library "
+            f"path): install it (Debian/Ubuntu: apt-get install {package}), or set MUJOCO_GL={other}, or unset "
+            "MUJOCO_GL to let ambs_jax probe for a working backend")
+
+
+def _renderer_error(e: BaseException) -> GLBackendError:
+    """The one-line GLBackendError for an OpenGL failure creating a ``mujoco.Renderer``."""
+    backend = os.environ.get("MUJOCO_GL", "?")
+    hint = ""
+    if backend in _GL_LIBRARIES:
+        lib, package, other = _GL_LIBRARIES[backend]
+        hint = f" (Debian/Ubuntu: apt-get install {package}), or set MUJOCO_GL={other}"
+    first = str(e).strip().split("\n")[0][:300]
+    return GLBackendError(f"MUJOCO_GL={backend}: MuJoCo cannot create an OpenGL renderer ({type(e).__name__}: "
+                          f"{first}): install a working OpenGL library for it{hint}")
+
+
 def ensure_gl_backend(candidates: Sequence[str] = _DEFAULT_GL_CANDIDATES, timeout_s: float = 120.0) -> str:
     """Select a working headless OpenGL backend for MuJoCo and return its name.
 
-    If ``MUJOCO_GL`` is already set in ``os.environ`` it is respected as is.
+    If ``MUJOCO_GL`` is already set in ``os.environ`` it is respected as is (only
+    checked, for ``egl`` and ``osmesa``, that the library it needs loads).
     Otherwise each candidate (default: ``"egl"``, then ``"osmesa"``) is tried in a
     short subprocess that creates a tiny ``mujoco.Renderer`` and renders once;
     the first that works is written to ``os.environ["MUJOCO_GL"]`` (and
@@ -125,10 +169,12 @@ def ensure_gl_backend(candidates: Sequence[str] = _DEFAULT_GL_CANDIDATES, timeou
 
     Raises:
       GLBackendError: if no candidate works; the message says what to install
-        and includes the stderr of the failed attempts.
+        and includes the stderr of the failed attempts. Also (one line) if the
+        preset ``MUJOCO_GL`` needs a library that is not installed.
     """
     preset = os.environ.get("MUJOCO_GL")
     if preset:
+        check_gl_library(preset)
         return preset
     key = tuple(candidates)
     if key in _GL_CACHE:
@@ -346,7 +392,12 @@ class DMCEnv:
 
             if entry is not None:
                 entry[1].close()
-            entry = (model, mujoco.Renderer(model, size, size))
+            try:
+                entry = (model, mujoco.Renderer(model, size, size))
+            except Exception as e:  # noqa: BLE001  PyOpenGL's errors (NullFunctionError, ...) share no base class
+                if not (isinstance(e, (ImportError, RuntimeError)) or type(e).__module__.startswith("OpenGL")):
+                    raise  # e.g. a ValueError: a size above the model's offscreen buffer, not a GL problem
+                raise _renderer_error(e) from e
             self._renderers[size] = entry
         return entry[1]
 
