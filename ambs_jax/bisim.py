@@ -1,6 +1,6 @@
 """Behavioural-similarity targets: closed-form W2 between diagonal Gaussians and the two bisimulation targets.
 
-Both loss forms of SPEC §1 live here, selected by `form` ("official" | "paper"):
+Both loss forms of docs/SPEC.md §1 live here, selected by `form` ("official" | "paper"):
 
     reward target    paper: |r_i - r_j|               official: Huber (smooth-L1, beta = 1) of r_i - r_j
     dynamics target  paper: W2(N(mu_i, s_i), N(mu_j, s_j))

@@ -1,13 +1,15 @@
 """The SAC + AMBS learner: `TrainState`, `create`, the ONE jitted `update`, and `act`.
 
-`update(state, batch)` runs SPEC §3 in the released code's order:
-    1. augment   four independent random shifts: v1, v2 of s and n1, n2 of s'
-    2. critic    y from the target encoder + target Q heads (actor on the online trunk), then Q1, Q2 on v1, v2;
-                 gradients into trunk, head, eta, Q heads; clip 40; the critic's Adam
-    3. represent recompute phi with the just-updated encoder; 0.5 l(Theta) + 0.01 model loss (official);
-                 the encoder's OWN Adam (trunk + head) and the model Adam (f_r, f_d, P-hat, decoder)
-    4. actor     every `actor_update_every` updates: actor on v1 (conv stopped), clip 40; temperature
-    5. targets   every `target_update_every` updates: Q heads tau 0.01, whole encoder (incl. eta) tau 0.05
+`update(state, batch)` runs docs/SPEC.md §3 in the released code's order, each stage a public pure function
+`(state, views, batch, key) -> (state, metrics)` (keys: `split_keys(state.rng)`; views: `make_views`):
+    1. augment   make_views: four independent random shifts, v1, v2 of s and n1, n2 of s'
+    2. critic    critic_step: y from the target encoder + target Q heads (actor on the online trunk), then Q1, Q2
+                 on v1, v2; gradients into trunk, head, eta, Q heads; clip 40; the critic's Adam
+    3. represent representation_step: recompute phi with the just-updated encoder; 0.5 l(Theta) + 0.01 model loss
+                 (official); the encoder's OWN Adam (trunk + head) and the model Adam (f_r, f_d, P-hat, decoder)
+    4. actor     actor_step, every `actor_update_every` updates: actor on v1 (conv stopped), clip 40; temperature
+    5. targets   target_step, every `target_update_every` updates: Q heads tau 0.01, whole encoder (incl. eta)
+                 tau 0.05
 """
 from __future__ import annotations
 
@@ -31,6 +33,7 @@ from ambs_jax.networks import (
     MetaLearner,
     RewardDecoder,
 )
+from ambs_jax.types import Batch, Views  # noqa: F401  (Batch re-exported: learner.Batch)
 
 Params = Any
 
@@ -68,15 +71,6 @@ def make_networks(cfg: LearnerConfig, action_dim: int) -> Networks:
                           cfg.layer_norm_eps),
         decoder=RewardDecoder(cfg.model_hidden_dim, cfg.layer_norm_eps),
     )
-
-
-class Batch(struct.PyTreeNode):
-    """A replay batch: obs / next_obs uint8 (B, H, W, C); action (B, A) float32; reward (B,) float32."""
-
-    obs: jax.Array
-    action: jax.Array
-    reward: jax.Array
-    next_obs: jax.Array
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -197,15 +191,39 @@ def create(cfg: LearnerConfig, obs_shape: tuple, action_dim: int, key: jax.Array
 
 
 # ----------------------------------------------------------------------------------------------------------
-# the update
+# the update's stages: pure functions (state, views, batch, key) -> (state, metrics)
 # ----------------------------------------------------------------------------------------------------------
+DIAG_SALT = 0xD1A6  # the diagnostics' key is folded from the augmentation key: the update's own streams stay as they were
+
+
+class StageKeys(NamedTuple):
+    """The keys of one update, from `split_keys(state.rng)`: what `make_views` and each stage receives."""
+
+    views: jax.Array  # make_views: the four random shifts
+    critic: tuple  # critic_step: (the target's a' ~ pi, the Q-spread diagnostic's actions)
+    representation: tuple  # representation_step: (the permutation j, the model loss's sample)
+    actor: jax.Array  # actor_step: a ~ pi
+    target: None = None  # target_step draws nothing
+
+
+def split_keys(rng) -> tuple[jax.Array, StageKeys]:
+    """(the state's next rng, the keys of this update): `rng` splits into 6 as the update always has."""
+    rng, k_aug, k_target, k_perm, k_model, k_actor = jax.random.split(rng, 6)
+    keys = StageKeys(views=k_aug, critic=(k_target, jax.random.fold_in(k_aug, DIAG_SALT)),
+                     representation=(k_perm, k_model), actor=k_actor)
+    return rng, keys
+
+
 def _freeze_trunk(grads):
     """Zero the conv trunk's gradients (Adam then leaves it exactly as it is)."""
     enc = grads["encoder"]
     return {**grads, "encoder": {**enc, "trunk": jax.tree_util.tree_map(jnp.zeros_like, enc["trunk"])}}
 
 
-DIAG_SALT = 0xD1A6  # the diagnostics' key is folded from the augmentation key: the update's own streams stay as they were
+def _apply_gradients(optimizer, grads, opt_state, params):
+    """One optimiser step: gradient -> optimiser -> apply. Returns (new params, new opt state, the updates)."""
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, updates
 
 
 def _encoder_flow(source: str, grads, updates) -> dict:
@@ -224,111 +242,131 @@ def _soft(target, online, tau):
     return jax.tree_util.tree_map(lambda t, o: t + tau * (o - t), target, online)
 
 
-def make_views(cfg: LearnerConfig, key, batch: Batch):
-    """Two independently shifted views of s and two of s' -> (2, B, H, W, C) each; the identity without
+def make_views(cfg: LearnerConfig, key, batch: Batch) -> Views:
+    """Two independently shifted views of s and two of s' -> Views of (2, B, H, W, C) each; the identity without
     augmentation."""
     pad = cfg.crop_pad if cfg.augment else 0
     ka = jax.random.split(key, 4)
     obs_views = jnp.stack([augment.random_shift(ka[0], batch.obs, pad), augment.random_shift(ka[1], batch.obs, pad)])
     next_views = jnp.stack([augment.random_shift(ka[2], batch.next_obs, pad),
                             augment.random_shift(ka[3], batch.next_obs, pad)])
-    return obs_views, next_views
+    return Views(obs=obs_views, next_obs=next_views)
+
+
+def critic_step(state: TrainState, views: Views, batch: Batch, key) -> tuple[TrainState, dict]:
+    """Stage 2: the soft Bellman target, then the double-Q loss on both views of s; its gradient (trunk, head, eta,
+    Q heads; clip 40) through the critic's Adam. Changes encoder, critic, critic_opt. key = StageKeys.critic."""
+    cfg, nets = state.cfg, state.nets
+    k_target, k_diag = key
+    target = losses.critic_target(nets, cfg, losses.TargetInputs(
+        encoder=state.encoder, target_encoder=state.target_encoder, target_q=state.target_critic["q"],
+        actor=state.actor, log_alpha=state.log_alpha, next_views=views.next_obs, reward=batch.reward), k_target)
+    params = {"encoder": state.encoder, "q": state.critic["q"]}
+    (_, aux), grads = jax.value_and_grad(losses.critic_loss, has_aux=True)(
+        params, nets, cfg, views.obs, batch.action, target)
+    if cfg.freeze_conv:
+        grads = _freeze_trunk(grads)
+    params, critic_opt, updates = _apply_gradients(critic_optimizer(cfg), grads, state.critic_opt, params)
+    encoder = params["encoder"]
+    metrics = {
+        "critic_loss": aux["critic_loss"], "q1": aux["q1"], "q2": aux["q2"], "target_q": jnp.mean(target),
+        **({"c": losses.part_weights(encoder["eta"], cfg)[1]} if cfg.split_embedding else {}),
+        **_encoder_flow("critic", grads["encoder"], updates["encoder"]),
+        **losses.embedding_spread(aux["h"], cfg),
+        **losses.q_action_spread(nets, params["q"], aux["z"], k_diag),
+    }
+    return state.replace(encoder=encoder, critic={"q": params["q"]}, critic_opt=critic_opt), metrics
+
+
+def representation_step(state: TrainState, views: Views, batch: Batch, key) -> tuple[TrainState, dict]:
+    """Stage 3: with the encoder as it now is, the representation + model loss (one backward pass, two optimisers:
+    the encoder's own Adam on trunk + head, the model Adam on f_r, f_d, P-hat, decoder); eta is kept. The identity
+    for SAC and DrQ (no representation loss). Changes encoder (trunk, head), encoder_opt, model, model_opt.
+    key = StageKeys.representation."""
+    cfg, nets = state.cfg, state.nets
+    if cfg.representation == "none":
+        return state, {}
+    k_perm, k_model = key
+    encoder = state.encoder
+    perm = jax.random.permutation(k_perm, batch.obs.shape[0])
+    params = {"encoder": {"trunk": encoder["trunk"], "head": encoder["head"]}, "model": state.model}
+    inputs = losses.RepresentationInputs(eta=encoder["eta"], actor=state.actor, obs_views=views.obs,
+                                         next_obs=views.next_obs[0], action=batch.action, reward=batch.reward,
+                                         perm=perm)
+    (_, aux), grads = jax.value_and_grad(losses.representation_loss, has_aux=True)(params, nets, cfg, inputs,
+                                                                                   k_model)
+    if cfg.freeze_conv:
+        grads = _freeze_trunk(grads)
+    new_enc, encoder_opt, enc_updates = _apply_gradients(encoder_optimizer(cfg), grads["encoder"],
+                                                         state.encoder_opt, params["encoder"])
+    model, model_opt, _ = _apply_gradients(model_optimizer(cfg), grads["model"], state.model_opt, state.model)
+    encoder = {"trunk": new_enc["trunk"], "head": new_enc["head"], "eta": encoder["eta"]}
+    metrics = {**aux, **_encoder_flow("rep", grads["encoder"], enc_updates)}
+    return state.replace(encoder=encoder, encoder_opt=encoder_opt, model=model, model_opt=model_opt), metrics
+
+
+ACTOR_METRICS = ("actor_loss", "alpha_loss", "entropy")
+
+
+def actor_step(state: TrainState, views: Views, batch: Batch, key) -> tuple[TrainState, dict]:
+    """Stage 4: the actor on view v1 (conv features and critic input stopped; clip 40), then the temperature.
+    Changes actor, actor_opt, log_alpha, alpha_opt, last_actor_metrics. key = StageKeys.actor."""
+    cfg, nets = state.cfg, state.nets
+    conv, h = losses.encode(nets, state.encoder, views.obs[0])
+    z, _ = losses.critic_input(h, state.encoder["eta"], cfg)
+    (_, a_aux), g = jax.value_and_grad(losses.actor_loss, has_aux=True)(
+        state.actor, nets, cfg, conv, z, state.critic["q"], state.log_alpha, key)
+    actor, actor_opt, _ = _apply_gradients(actor_optimizer(cfg), g, state.actor_opt, state.actor)
+    (_, t_aux), g = jax.value_and_grad(losses.alpha_loss, has_aux=True)(
+        state.log_alpha, a_aux["log_prob"], state.target_entropy)
+    log_alpha, alpha_opt, _ = _apply_gradients(alpha_optimizer(cfg), g, state.alpha_opt, state.log_alpha)
+    metrics = {"actor_loss": a_aux["actor_loss"], "alpha_loss": t_aux["alpha_loss"], "entropy": a_aux["entropy"]}
+    return state.replace(actor=actor, actor_opt=actor_opt, log_alpha=log_alpha, alpha_opt=alpha_opt,
+                         last_actor_metrics=metrics), metrics
+
+
+def target_step(state: TrainState, views: Views, batch: Batch, key) -> tuple[TrainState, dict]:
+    """Stage 5: soft targets, Q heads tau `critic_tau`, the whole encoder (eta included) tau `encoder_tau`.
+    Changes target_encoder, target_critic; reads neither views, batch nor key (StageKeys.target is None)."""
+    cfg = state.cfg
+    return state.replace(target_encoder=_soft(state.target_encoder, state.encoder, cfg.encoder_tau),
+                         target_critic=_soft(state.target_critic, state.critic, cfg.critic_tau)), {}
+
+
+# the TrainState fields each scheduled stage changes (the schedule's lax.cond carries only these)
+ACTOR_FIELDS = ("actor", "actor_opt", "log_alpha", "alpha_opt", "last_actor_metrics")
+TARGET_FIELDS = ("target_encoder", "target_critic")
+
+
+def _on_schedule(run: jax.Array, stage, fields, skip_metrics, state, views, batch, key):
+    """`stage` if `run` (a traced bool) else the identity with `skip_metrics`, under one lax.cond over `fields`."""
+    def yes(parts):
+        s, m = stage(state.replace(**parts), views, batch, key)
+        return {f: getattr(s, f) for f in fields}, m
+
+    def no(parts):
+        return parts, skip_metrics
+
+    parts, metrics = jax.lax.cond(run, yes, no, {f: getattr(state, f) for f in fields})
+    return state.replace(**parts), metrics
 
 
 def _update(state: TrainState, batch: Batch, schedule_step=None):
-    cfg, nets = state.cfg, state.nets
-    b = batch.obs.shape[0]
-    rng, k_aug, k_target, k_perm, k_model, k_actor = jax.random.split(state.rng, 6)
+    """The update, un-jitted: make_views, critic_step, representation_step, then actor_step every
+    `actor_update_every` and target_step every `target_update_every` values of the schedule step."""
+    cfg = state.cfg
     sched = state.step if schedule_step is None else jnp.asarray(schedule_step, jnp.int32)
-
-    # 1. augmentation: four independent views ----------------------------------------------------------
-    obs_views, next_views = make_views(cfg, k_aug, batch)
-    v1, n1 = obs_views[0], next_views[0]
-
-    # 2. critic -------------------------------------------------------------------------------------------
-    target = losses.critic_target(nets, cfg, state.encoder, state.target_encoder, state.target_critic["q"],
-                                  state.actor, state.log_alpha, next_views, batch.reward, k_target)
-    critic_params = {"encoder": state.encoder, "q": state.critic["q"]}
-    (_, c_aux), grads = jax.value_and_grad(losses.critic_loss, has_aux=True)(
-        critic_params, nets, cfg, obs_views, batch.action, target)
-    if cfg.freeze_conv:
-        grads = _freeze_trunk(grads)
-    updates, critic_opt = critic_optimizer(cfg).update(grads, state.critic_opt, critic_params)
-    diag = _encoder_flow("critic", grads["encoder"], updates["encoder"])
-    critic_params = optax.apply_updates(critic_params, updates)
-    encoder, critic = critic_params["encoder"], {"q": critic_params["q"]}
-
-    # 3. representation + model (one backward pass, two optimisers); SAC and DrQ have none --------------
-    if cfg.representation == "none":
-        r_aux, encoder_opt, model_opt, model = {}, state.encoder_opt, state.model_opt, state.model
-    else:
-        perm = jax.random.permutation(k_perm, b)
-        rep_params = {"encoder": {"trunk": encoder["trunk"], "head": encoder["head"]}, "model": state.model}
-        (_, r_aux), grads = jax.value_and_grad(losses.representation_loss, has_aux=True)(
-            rep_params, nets, cfg, encoder["eta"], state.actor, obs_views, n1, batch.action, batch.reward, perm,
-            k_model)
-        if cfg.freeze_conv:
-            grads = _freeze_trunk(grads)
-        enc_updates, encoder_opt = encoder_optimizer(cfg).update(grads["encoder"], state.encoder_opt,
-                                                                 rep_params["encoder"])
-        diag |= _encoder_flow("rep", grads["encoder"], enc_updates)
-        new_enc = optax.apply_updates(rep_params["encoder"], enc_updates)
-        encoder = {"trunk": new_enc["trunk"], "head": new_enc["head"], "eta": encoder["eta"]}
-        model_updates, model_opt = model_optimizer(cfg).update(grads["model"], state.model_opt, state.model)
-        model = optax.apply_updates(state.model, model_updates)
-
-    # 4. actor + temperature, every actor_update_every updates ------------------------------------------
-    def actor_step(args):
-        actor, actor_opt, log_alpha, alpha_opt = args
-        conv, h = losses.encode(nets, encoder, v1)
-        z, _ = losses.critic_input(h, encoder["eta"], cfg)
-        (_, a_aux), g = jax.value_and_grad(losses.actor_loss, has_aux=True)(
-            actor, nets, cfg, conv, z, critic["q"], log_alpha, k_actor)
-        upd, actor_opt = actor_optimizer(cfg).update(g, actor_opt, actor)
-        actor = optax.apply_updates(actor, upd)
-        (_, t_aux), g = jax.value_and_grad(losses.alpha_loss, has_aux=True)(
-            log_alpha, a_aux["log_prob"], state.target_entropy)
-        upd, alpha_opt = alpha_optimizer(cfg).update(g, alpha_opt, log_alpha)
-        log_alpha = optax.apply_updates(log_alpha, upd)
-        metrics = {"actor_loss": a_aux["actor_loss"], "alpha_loss": t_aux["alpha_loss"],
-                   "entropy": a_aux["entropy"]}
-        return (actor, actor_opt, log_alpha, alpha_opt), metrics
-
-    def no_actor_step(args):
-        return args, state.last_actor_metrics
-
-    (actor, actor_opt, log_alpha, alpha_opt), actor_metrics = jax.lax.cond(
-        sched % cfg.actor_update_every == 0, actor_step, no_actor_step,
-        (state.actor, state.actor_opt, state.log_alpha, state.alpha_opt))
-
-    # 5. soft targets, every target_update_every updates ------------------------------------------------
-    def target_step(args):
-        t_enc, t_critic = args
-        return _soft(t_enc, encoder, cfg.encoder_tau), _soft(t_critic, critic, cfg.critic_tau)
-
-    target_encoder, target_critic = jax.lax.cond(
-        sched % cfg.target_update_every == 0, target_step, lambda a: a, (state.target_encoder, state.target_critic))
-
-    new_state = state.replace(
-        step=state.step + 1, rng=rng, encoder=encoder, critic=critic, actor=actor, model=model,
-        log_alpha=log_alpha, target_encoder=target_encoder, target_critic=target_critic, critic_opt=critic_opt,
-        encoder_opt=encoder_opt, model_opt=model_opt, actor_opt=actor_opt, alpha_opt=alpha_opt,
-        last_actor_metrics=actor_metrics)
-    metrics = {
-        "critic_loss": c_aux["critic_loss"],
-        "q1": c_aux["q1"],
-        "q2": c_aux["q2"],
-        "target_q": jnp.mean(target),
-        **({"c": losses.part_weights(encoder["eta"], cfg)[1]} if cfg.split_embedding else {}),
-        "alpha": jnp.exp(log_alpha),
-        "batch_reward": jnp.mean(batch.reward),
-        **{k: v for k, v in r_aux.items()},
-        **actor_metrics,
-        **diag,
-        **losses.embedding_spread(c_aux["h"], cfg),
-        **losses.q_action_spread(nets, critic["q"], c_aux["z"], jax.random.fold_in(k_aug, DIAG_SALT)),
-    }
-    return new_state, metrics
+    rng, keys = split_keys(state.rng)
+    views = make_views(cfg, keys.views, batch)
+    state, c_metrics = critic_step(state, views, batch, keys.critic)
+    state, r_metrics = representation_step(state, views, batch, keys.representation)
+    state, a_metrics = _on_schedule(sched % cfg.actor_update_every == 0, actor_step, ACTOR_FIELDS,
+                                    state.last_actor_metrics, state, views, batch, keys.actor)
+    state, _ = _on_schedule(sched % cfg.target_update_every == 0, target_step, TARGET_FIELDS, {}, state, views,
+                            batch, keys.target)
+    metrics = {**c_metrics, "alpha": jnp.exp(state.log_alpha), "batch_reward": jnp.mean(batch.reward),
+               **r_metrics, **a_metrics}
+    return state.replace(step=state.step + 1, rng=rng), metrics
 
 
 update = jax.jit(_update, donate_argnums=0)

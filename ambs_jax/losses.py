@@ -1,17 +1,18 @@
 """Every loss of SAC + AMBS, one function each: `(params, ...) -> (loss, aux)`.
 
-    critic_target        SPEC §3.2 / paper eq. 12-13   y = r + gamma * mean_views[min Q_bar(n, a') - alpha log pi(a'|n)]
-    critic_loss          SPEC §3.2 / paper eq. 12      Q1, Q2 on both views of s against y
-    representation_loss  SPEC §1, §3.3 / paper eq. 9   the meta-learner regression l(Theta), both loss forms
-    model_loss           SPEC §1 / paper eq. 14        P-hat's likelihood-style loss (+ reward decoder, official)
-    actor_loss           SPEC §3.4 / paper eq. 10      alpha log pi - min(Q1, Q2), critic encoder stopped
-    alpha_loss           SPEC §3.4 / paper eq. 11      alpha * stop(-log pi - H_bar)
+    critic_target        docs/SPEC.md §3.2 / paper eq. 12-13   y = r + gamma * mean_views[min Q_bar(n, a') - alpha log pi(a'|n)]
+    critic_loss          docs/SPEC.md §3.2 / paper eq. 12      Q1, Q2 on both views of s against y
+    representation_loss  docs/SPEC.md §1, §3.3 / paper eq. 9   the meta-learner regression l(Theta), both loss forms
+    model_loss           docs/SPEC.md §1 / paper eq. 14        P-hat's likelihood-style loss (+ reward decoder, official)
+    actor_loss           docs/SPEC.md §3.4 / paper eq. 10      alpha log pi - min(Q1, Q2), critic encoder stopped
+    alpha_loss           docs/SPEC.md §3.4 / paper eq. 11      alpha * stop(-log pi - H_bar)
 
 `nets` is the `Networks` bundle of `ambs_jax.learner` (Flax modules; no parameters inside).
 """
 from __future__ import annotations
 
 import math
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -47,14 +48,17 @@ def encode(nets, enc_params, obs):
     return conv, nets.head.apply(enc_params["head"], conv)
 
 
-def part_weights(eta, cfg):
+def part_weights(eta, cfg, c=None):
     """(w_r, w_d): the weights of the reward and dynamics parts, (1 - c, c) with c = softmax(eta)[1].
 
     c_mode "fixed" stops eta's gradient (c stays at its initial 0.5); "dbc" uses DBC's fixed (1, gamma).
+    With `c` given (a dynamics weight already computed, e.g. stopped) eta is not read: the weights are (1 - c, c),
+    or DBC's under c_mode "dbc".
     """
     if cfg.c_mode == "dbc":
         return jnp.float32(1.0), jnp.float32(cfg.discount)
-    c = adaptive_weight(eta if cfg.c_mode == "learned" else sg(eta))
+    if c is None:
+        c = adaptive_weight(eta if cfg.c_mode == "learned" else sg(eta))
     return 1.0 - c, c
 
 
@@ -75,22 +79,34 @@ def _flat(views):
 # ----------------------------------------------------------------------------------------------------------
 # critic
 # ----------------------------------------------------------------------------------------------------------
-def critic_target(nets, cfg, enc_params, target_enc, target_q, actor_params, log_alpha, next_views, reward, key):
-    """Soft Bellman target y (B,), no gradient. next_views: (V, B, H, W, C) uint8 views of s'.
+class TargetInputs(NamedTuple):
+    """What the soft Bellman target reads (`critic_target`)."""
+
+    encoder: Any  # the ONLINE encoder {"trunk", "head", "eta"}: its conv trunk feeds the actor
+    target_encoder: Any  # {"trunk", "head", "eta"}
+    target_q: Any  # the target double-Q heads
+    actor: Any  # the actor's parameters
+    log_alpha: jax.Array  # ()
+    next_views: jax.Array  # (V, B, H, W, C) uint8 views of s'
+    reward: jax.Array  # (B,)
+
+
+def critic_target(nets, cfg, inputs: TargetInputs, key):
+    """Soft Bellman target y (B,), no gradient, averaged over the V views of s' in `inputs.next_views`.
 
     a' ~ pi(.|n) uses the ONLINE conv trunk (the actor shares the critic's trunk); Q_bar uses the target
-    encoder (conv, head, eta) and the target Q heads. The target is averaged over the V views.
+    encoder (conv, head, eta) and the target Q heads.
     """
-    v, b = next_views.shape[:2]
-    flat = _flat(next_views)
-    conv_online = nets.trunk.apply(enc_params["trunk"], flat)
-    next_action, next_log_prob = policy(nets, actor_params, conv_online, key)
-    _, h_bar = encode(nets, target_enc, flat)
-    z_bar, _ = critic_input(h_bar, target_enc["eta"], cfg)
-    q_bar = jnp.min(nets.critic.apply(target_q, z_bar, next_action), axis=0)
-    value = q_bar - jnp.exp(log_alpha) * next_log_prob
+    v, b = inputs.next_views.shape[:2]
+    flat = _flat(inputs.next_views)
+    conv_online = nets.trunk.apply(inputs.encoder["trunk"], flat)
+    next_action, next_log_prob = policy(nets, inputs.actor, conv_online, key)
+    _, h_bar = encode(nets, inputs.target_encoder, flat)
+    z_bar, _ = critic_input(h_bar, inputs.target_encoder["eta"], cfg)
+    q_bar = jnp.min(nets.critic.apply(inputs.target_q, z_bar, next_action), axis=0)
+    value = q_bar - jnp.exp(inputs.log_alpha) * next_log_prob
     value = jnp.mean(value.reshape(v, b), axis=0)
-    return sg(reward + cfg.discount * value)
+    return sg(inputs.reward + cfg.discount * value)
 
 
 def critic_loss(critic_params, nets, cfg, obs_views, action, target):
@@ -114,13 +130,23 @@ def critic_loss(critic_params, nets, cfg, obs_views, action, target):
 # ----------------------------------------------------------------------------------------------------------
 # representation: meta-learners f_r, f_d and the dynamics model P-hat
 # ----------------------------------------------------------------------------------------------------------
-def representation_loss(
-    rep_params, nets, cfg, eta, actor_params, obs_views, next_obs, action, reward, perm, key
-):
+class RepresentationInputs(NamedTuple):
+    """What the representation + model loss reads besides its parameters (`representation_loss`)."""
+
+    eta: jax.Array  # (2,) the critic encoder's eta: c = softmax(eta)[1], stopped
+    actor: Any  # the actor's parameters (the official form's target action)
+    obs_views: jax.Array  # (2, B, H, W, C) views v1, v2 of s
+    next_obs: jax.Array  # (B, H, W, C) view n1 of s'
+    action: jax.Array  # (B, A) buffer actions
+    reward: jax.Array  # (B,)
+    perm: jax.Array  # (B,) int: the j paired with each i
+
+
+def representation_loss(rep_params, nets, cfg, inputs: RepresentationInputs, key):
     """0.5 * l(Theta) + 0.01 * model loss (official) or l(Theta) + model loss (paper); one backward pass.
 
-    rep_params = {"encoder": {"trunk", "head"}, "model": {"f_r", "f_d", "dyn", "decoder"}}
-    obs_views: (2, B, H, W, C) views v1, v2 of s;  next_obs: (B, H, W, C) view n1 of s';  perm: (B,) the j's.
+    rep_params = {"encoder": {"trunk", "head"}, "model": {"f_r", "f_d", "dyn", "decoder"}}; `inputs` the views,
+    the transition, the permutation and eta; `key` the model loss's sample.
 
     Targets are under stop-gradient; c = softmax(eta)[1] is stopped (eta is not an argument of the gradient).
     l(Theta) terms (i = batch order, j = perm):
@@ -133,11 +159,12 @@ def representation_loss(
     """
     form = cfg.loss_form
     enc, model = rep_params["encoder"], rep_params["model"]
-    c = sg(part_weights(eta, cfg)[1])
+    action, reward, perm = inputs.action, inputs.reward, inputs.perm
+    c = sg(part_weights(inputs.eta, cfg)[1])
     ld = cfg.latent_dim
 
-    b = obs_views.shape[1]
-    conv = nets.trunk.apply(enc["trunk"], _flat(obs_views))
+    b = inputs.obs_views.shape[1]
+    conv = nets.trunk.apply(enc["trunk"], _flat(inputs.obs_views))
     if not cfg.representation_trunk_grad:  # the diagnosis variant: these losses train the Dense+LN head only
         conv = sg(conv)
     h = nets.head.apply(enc["head"], conv)
@@ -146,14 +173,14 @@ def representation_loss(
         rep, aux = dbc_loss(model, nets, cfg, h1, perm, reward, action)
         target_action = None
     elif form == "official":
-        mean, _ = nets.actor.apply(actor_params, sg(conv[:b]))
+        mean, _ = nets.actor.apply(inputs.actor, sg(conv[:b]))
         target_action = sg(jnp.tanh(mean))  # the policy's deterministic action at s_i (view 1)
     else:
         target_action = action  # the buffer action a_i
     if cfg.representation == "ambs":
         rep, aux = meta_learner_loss(model, nets, cfg, c, h1, h2, perm, reward, target_action)
 
-    _, h_next = encode(nets, enc, next_obs)
+    _, h_next = encode(nets, enc, inputs.next_obs)
     next_latent = sg(h_next[:, -ld:])  # phi_d(s'^1): online encoder, stopped
     zd1 = h1[:, -ld:]
     m_loss, m_aux = model_loss(model, nets, cfg, zd1 if form == "official" else sg(zd1), action, next_latent,
@@ -175,10 +202,7 @@ def meta_learner_loss(model_params, nets, cfg, c, h1, h2, perm, reward, target_a
     form = cfg.loss_form
     rd = cfg.reward_dim
     split = cfg.split_embedding
-    if cfg.c_mode == "dbc":
-        w_r, w_d = 1.0, cfg.discount
-    else:
-        w_r, w_d = 1.0 - c, c
+    w_r, w_d = part_weights(None, cfg, c=c)
     zd1 = h1[:, rd:] if split else h1
 
     mu, sigma = nets.dyn.apply(model_params["dyn"], sg(zd1), sg(target_action))

@@ -1,4 +1,4 @@
-"""Flax modules of AMBS (SPEC §2) and their initialisers.
+"""Flax modules of AMBS (docs/SPEC.md §2) and their initialisers.
 
 Shapes (B = batch, A = action dim, C = 3 * frame stack):
     ConvTrunk        uint8 (B, 84, 84, C)  -> float (B, 35 * 35 * 32)      84 -> 41 -> 39 -> 37 -> 35, VALID

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ambs_jax.learner import Batch
+from ambs_jax.types import Batch
 
 
 class ReplayBuffer(struct.PyTreeNode):

@@ -13,7 +13,7 @@ leaves out the convolutions cuDNN runs, and the convolutions + matmuls counted f
 every backend; the table's GFLOP/upd and TFLOP/s).
 
 Writes a JSON record (default results/benchmark_<device_kind>.json), a bar plot (same stem, .png) and a table.
-Reference (SPEC): the released PyTorch code does 18.5 updates/s (54 ms/update) at batch 128 on an H200; the
+Reference (docs/SPEC.md §7): the released PyTorch code does 18.5 updates/s (54 ms/update) at batch 128 on an H200; the
 target here is 1.0 ms/update at batch 128.
 """
 from __future__ import annotations
@@ -29,6 +29,7 @@ import shlex
 import statistics
 import sys
 import time
+from functools import partial
 
 # JAX must not grab all GPU memory up front: peak_bytes_in_use then means what the benchmark really used.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -51,7 +52,7 @@ FRAME_STACK = 3
 EPISODE_AGENT_STEPS = 250  # cheetah_run: 1000 environment steps at action repeat 4
 TARGET_MS_B128 = 1.0
 REFERENCE = {
-    "what": "the released PyTorch AMBS code, one update at batch 128 (SPEC)",
+    "what": "the released PyTorch AMBS code, one update at batch 128 (docs/SPEC.md §7)",
     "device": "NVIDIA H200",
     "batch_size": 128,
     "updates_per_s": 18.5,
@@ -107,9 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                 "per-seed conv weights become grouped convolutions), map "
                                                 "(lax.map: the seeds' updates one after another in one call) "
                                                 "and unroll (n copies of the update in one program)")
-    a("--breakdown", action="store_true", help="also time the update's stages alone (augment, critic target, "
-                                                "critic grad, representation grad, actor grad) at the first "
-                                                "batch size: a per-stage profile")
+    a("--breakdown", action="store_true", help="also time the update's stages alone (augment: learner.make_views; "
+                                                "learner.critic_step, representation_step, actor_step, "
+                                                "target_step) at the first batch size: a per-stage profile")
     a("--render-load", default="", help="comma-separated numbers of processes N (e.g. 1,5): also time the K = 1 "
                                         "update at the first batch size while N processes step the training "
                                         "loop's cheetah_run env (ambs_jax.envs.make_env: action repeat 4, one "
@@ -334,55 +335,30 @@ def _finite(tree) -> bool:
 
 
 def breakdown_stages(state, batch):
-    """The update's stages as separate pure functions of (state, batch), each run alone (a per-stage profile;
-    the stages of one update also share work XLA fuses, so the parts need not add up to the whole)."""
-    from ambs_jax import losses
-
-    cfg, nets = state.cfg, state.nets
-    k = jax.random.split(state.rng, 6)
-    b = batch.obs.shape[0]
-
-    def views(st, bt):
-        return learner.make_views(cfg, k[1], bt)
-
-    def target(st, bt):
-        _, nv = learner.make_views(cfg, k[1], bt)
-        return losses.critic_target(nets, cfg, st.encoder, st.target_encoder, st.target_critic["q"], st.actor,
-                                    st.log_alpha, nv, bt.reward, k[2])
-
-    def critic_grad(st, bt):
-        ov, _ = learner.make_views(cfg, k[1], bt)
-        params = {"encoder": st.encoder, "q": st.critic["q"]}
-        return jax.grad(lambda p: losses.critic_loss(p, nets, cfg, ov, bt.action, bt.reward)[0])(params)
-
-    def representation_grad(st, bt):
-        ov, nv = learner.make_views(cfg, k[1], bt)
-        params = {"encoder": {"trunk": st.encoder["trunk"], "head": st.encoder["head"]}, "model": st.model}
-        perm = jax.random.permutation(k[3], b)
-        return jax.grad(lambda p: losses.representation_loss(p, nets, cfg, st.encoder["eta"], st.actor, ov, nv[0],
-                                                             bt.action, bt.reward, perm, k[4])[0])(params)
-
-    def actor_grad(st, bt):
-        ov, _ = learner.make_views(cfg, k[1], bt)
-        conv, h = losses.encode(nets, st.encoder, ov[0])
-        z, _ = losses.critic_input(h, st.encoder["eta"], cfg)
-        return jax.grad(lambda a: losses.actor_loss(a, nets, cfg, conv, z, st.critic["q"], st.log_alpha, k[5])[0])(
-            st.actor)
-
-    stages = {"augment (4 views)": views, "critic target": target, "critic loss + grad": critic_grad,
-              "actor loss + grad": actor_grad}
-    if cfg.representation != "none":
-        stages["representation + model loss + grad"] = representation_grad
+    """name -> (fn, args): the update's stages, `learner.make_views` and the learner's public stage functions, each
+    run alone on the update's own keys (`learner.split_keys`) and views (a per-stage profile; the stages of one
+    update also share work XLA fuses, so the parts need not add up to the whole)."""
+    _, keys = learner.split_keys(state.rng)
+    views = learner.make_views(state.cfg, keys.views, batch)
+    stages = {
+        "augment (4 views)": (partial(learner.make_views, state.cfg), (keys.views, batch)),
+        "critic_step": (learner.critic_step, (state, views, batch, keys.critic)),
+        "representation_step": (learner.representation_step, (state, views, batch, keys.representation)),
+        "actor_step": (learner.actor_step, (state, views, batch, keys.actor)),
+        "target_step": (learner.target_step, (state, views, batch, keys.target)),
+    }
+    if state.cfg.representation == "none":  # SAC, DrQ: the stage is the identity
+        del stages["representation_step"]
     return stages
 
 
 def bench_breakdown(state, batch_size: int, ns, key) -> list[dict]:
     batch = synthetic(key, (batch_size,))
     out = []
-    for name, f in breakdown_stages(state, batch).items():
-        compiled = jax.jit(f).lower(state, batch).compile()
-        jax.block_until_ready(compiled(state, batch))
-        med, _ = _median_window(lambda: jax.block_until_ready([compiled(state, batch) for _ in range(ns.iters)]),
+    for name, (f, args) in breakdown_stages(state, batch).items():
+        compiled = jax.jit(f).lower(*args).compile()
+        jax.block_until_ready(compiled(*args))
+        med, _ = _median_window(lambda: jax.block_until_ready([compiled(*args) for _ in range(ns.iters)]),
                                 ns.windows)
         out.append({"stage": name, "batch_size": batch_size, "ms": 1e3 * med / ns.iters,
                     "flops_xla": xla_flops(compiled)})

@@ -1,4 +1,4 @@
-"""Float64 NumPy re-implementations of the networks and losses, written from SPEC §1-§3 (test references)."""
+"""Float64 NumPy re-implementations of the networks and losses, written from docs/SPEC.md §1-§3 (test references)."""
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""Baselines and ablations (SPEC §6): every agent compiles and runs, and its structure holds."""
+"""Baselines and ablations (docs/SPEC.md §6): every agent compiles and runs, and its structure holds."""
 import chex
 import jax
 import jax.numpy as jnp

@@ -33,9 +33,10 @@ def test_benchmark_quick(tmp_path):
             assert _pos(rec[f]), (f, rec[f])
         assert math.isclose(rec["ms_per_update"] * rec["updates_per_s"], 1e3, rel_tol=1e-6)
         assert rec["metrics_finite"]
-        # the jaxpr count of convolutions + matmuls agrees with XLA's CPU count (which also has the elementwise ops)
+        # the jaxpr count of convolutions + matmuls agrees with XLA's CPU count (which also has the elementwise ops:
+        # at this tiny size those are ~5 % since the diagnostics' gradient norms square every trunk/head parameter)
         assert _pos(rec["model_flops_per_update"]) and _pos(rec["model_tflops_per_s"])
-        assert math.isclose(rec["model_flops_per_update"], r["records"][0]["flops_per_update"], rel_tol=0.05)
+        assert math.isclose(rec["model_flops_per_update"], r["records"][0]["flops_per_update"], rel_tol=0.08)
         assert rec["peak_bytes_in_use"] is None or rec["peak_bytes_in_use"] > 0
     for f in ("add_ms", "add_ms_device_inputs", "sample_ms"):
         assert _pos(r["replay"][f]), (f, r["replay"][f])
@@ -49,7 +50,8 @@ def test_benchmark_quick(tmp_path):
         assert rec["metrics_finite"] and _pos(rec["ms_per_call"]) and _pos(rec["model_tflops_per_s"])
         assert math.isclose(rec["model_flops_per_call"], 2 * r["records"][0]["model_flops_per_update"], rel_tol=1e-9)
     stages = {x["stage"]: x for x in r["stages"]}
-    assert {"critic target", "critic loss + grad", "representation + model loss + grad"} <= set(stages)
+    # the learner's own public stage functions, each timed alone
+    assert set(stages) == {"augment (4 views)", "critic_step", "representation_step", "actor_step", "target_step"}
     assert all(_pos(x["ms"]) for x in r["stages"])
     # a run cut short keeps its JSON (written after every record); --replot draws it
     r["complete"], r["replay"], r["seed_records"], r["records"] = False, None, [], r["records"][:1]

@@ -1,4 +1,4 @@
-"""The TrainState, the one jitted update, and the gradient structure of SPEC §3."""
+"""The TrainState, the one jitted update, and the gradient structure of docs/SPEC.md §3."""
 import chex
 import jax
 import jax.numpy as jnp
@@ -115,9 +115,10 @@ def test_representation_step_leaves_eta_unchanged():
     rep_params = {"encoder": {"trunk": s.encoder["trunk"], "head": s.encoder["head"]}, "model": s.model}
     views = jnp.stack([batch.obs, batch.obs])
     eta = jnp.array([0.2, -0.1])
-    g_eta = jax.grad(lambda e: losses.representation_loss(rep_params, s.nets, s.cfg, e, s.actor, views,
-                                                          batch.next_obs, batch.action, batch.reward,
-                                                          jnp.arange(8)[::-1], jax.random.PRNGKey(0))[0])(eta)
+    g_eta = jax.grad(lambda e: losses.representation_loss(
+        rep_params, s.nets, s.cfg, losses.RepresentationInputs(e, s.actor, views, batch.next_obs, batch.action,
+                                                               batch.reward, jnp.arange(8)[::-1]),
+        jax.random.PRNGKey(0))[0])(eta)
     np.testing.assert_array_equal(g_eta, np.zeros(2))
 
 

@@ -49,8 +49,9 @@ def test_critic_target_and_loss_match_numpy():
     nets = state.nets
     key = jax.random.PRNGKey(7)
     views = jnp.stack([batch.next_obs, batch.next_obs[::-1]])
-    y = losses.critic_target(nets, cfg, state.encoder, state.target_encoder, state.target_critic["q"], state.actor,
-                             state.log_alpha, views, batch.reward, key)
+    y = losses.critic_target(nets, cfg, losses.TargetInputs(state.encoder, state.target_encoder,
+                                                            state.target_critic["q"], state.actor, state.log_alpha,
+                                                            views, batch.reward), key)
     chex.assert_shape(y, (B,))
     enc, tenc = np_ref.f64(state.encoder), np_ref.f64(state.target_encoder)
     flat = np.concatenate([np.asarray(batch.next_obs), np.asarray(batch.next_obs)[::-1]])
@@ -142,8 +143,9 @@ def test_representation_loss_composes_weights_and_stops_gradients(form):
         return 0.5 * rep + 0.01 * m if form == "official" else rep + m
 
     def lib(p):
-        return losses.representation_loss(p, nets, cfg, eta, state.actor, views, batch.next_obs, batch.action,
-                                          batch.reward, perm, key)[0]
+        inputs = losses.RepresentationInputs(eta, state.actor, views, batch.next_obs, batch.action, batch.reward,
+                                             perm)
+        return losses.representation_loss(p, nets, cfg, inputs, key)[0]
 
     np.testing.assert_allclose(lib(rep_params), reference(rep_params), rtol=1e-5)
     g_lib, g_ref = jax.grad(lib)(rep_params), jax.grad(reference)(rep_params)

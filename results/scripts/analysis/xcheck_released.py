@@ -451,8 +451,9 @@ def ours_piecewise(st, dr):
     # encoder forward
     conv, h = losses.encode(nets, st.encoder, v1)
     out["conv_v1"], out["h_v1"] = conv, h
-    target = losses.critic_target(nets, cfg, st.encoder, st.target_encoder, st.target_critic["q"], st.actor,
-                                  st.log_alpha, next_views, batch.reward, dr["k_target"])
+    target = losses.critic_target(nets, cfg, losses.TargetInputs(st.encoder, st.target_encoder, st.target_critic["q"],
+                                                                 st.actor, st.log_alpha, next_views, batch.reward),
+                                  dr["k_target"])
     out["target"] = target
     cp = {"encoder": st.encoder, "q": st.critic["q"]}
     (closs, c_aux), g = jax.value_and_grad(losses.critic_loss, has_aux=True)(cp, nets, cfg, obs_views,
@@ -467,7 +468,8 @@ def ours_piecewise(st, dr):
     perm = jnp.asarray(dr["perm"])
     rp = {"encoder": {"trunk": encoder["trunk"], "head": encoder["head"]}, "model": st.model}
     (rl, r_aux), rg = jax.value_and_grad(losses.representation_loss, has_aux=True)(
-        rp, nets, cfg, encoder["eta"], st.actor, obs_views, n1, batch.action, batch.reward, perm, dr["k_model"])
+        rp, nets, cfg, losses.RepresentationInputs(encoder["eta"], st.actor, obs_views, n1, batch.action, batch.reward,
+                                                   perm), dr["k_model"])
     out["rep_total"], out["r_aux"], out["rep_grads"] = rl, r_aux, rg
     # the reward / dynamics halves of l(Theta), recomputed from our modules (the loss returns only their sum)
     conv_b, hh = losses.encode(nets, rp["encoder"], losses._flat(obs_views))
