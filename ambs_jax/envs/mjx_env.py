@@ -25,6 +25,10 @@ Everything is a pure function of an immutable `EnvState`; batch worlds with ``ja
     states, reward, done = jax.jit(jax.vmap(env.step))(states, actions)        # (4096,) each
     states = jax.jit(jax.vmap(env.auto_reset))(states, done, keys)             # finished worlds start over
 
+``MJXEnv(task, video_frames=T)`` adds the natural-video background's per-world frame counter (`EnvState.bg_frame`)
+and loads the XML recoloured as the dm-control backend's ``--background video`` does; `mjx_render.composite_video`
+applies the mask to the rendered frames.
+
 Pixels come from MJX's ray tracer (`ambs_jax.envs.mjx_render`), and `ambs_jax.envs.mjx_pool` makes both a
 training env pool (`experiments.run --env-backend mjx`). Tasks: the paper's six (cartpole_swingup, cheetah_run,
 walker_walk, reacher_easy, finger_spin, ball_in_cup_catch; its string is a spatial tendon, which MJX simulates).
@@ -51,6 +55,11 @@ OVERFLOW_NAMES = {1: "constraint rows (njmax)", 2: "constraint Jacobian (njmax_n
                   8: "contacts (naconmax)", 16: "CCD contacts", 32: "height-field contacts", 128: "island dofs (nvmax)",
                   256: "EPA horizon"}
 DROPPED_OVERFLOWS = sum(OVERFLOW_NAMES)  # their mask (distinct bits: the sum is the OR)
+
+
+# a video background's random start frame is drawn from the reset key folded with this (the physics' draws stay
+# those of a clean reset)
+VIDEO_KEY_FOLD = 77
 
 
 def overflow_names(bits: int) -> list[str]:
@@ -365,8 +374,11 @@ def check_task(task: str) -> None:
                          "(--env-backend dmc runs the others)")
 
 
-def load_model(task: str):
-    """dm-control's MjModel of `task`, energy flag cleared (MJX refuses it; it never enters the dynamics)."""
+def load_model(task: str, recolour: bool = False):
+    """dm-control's MjModel of `task`, energy flag cleared (MJX refuses it; it never enters the dynamics).
+    `recolour`: the XML first goes through `backgrounds.recolour_model_xml`, the recolouring the dm-control
+    backend's ``--background video`` loads (blue sky without stars, floor grey or bluer, blue body colours made
+    orange), so the B > G and B > R mask takes the same pixels; colours only, the dynamics are unchanged."""
     import importlib
 
     ensure_gl_backend()  # dm-control reads MUJOCO_GL when first imported: choose it before mujoco / dm_control come in
@@ -375,6 +387,10 @@ def load_model(task: str):
     check_task(task)
     module = importlib.import_module(f"dm_control.suite.{TASKS[task].domain}")
     xml, assets = module.get_model_and_assets(**TASKS[task].model_kwargs)
+    if recolour:
+        from ambs_jax.envs.backgrounds import recolour_model_xml
+
+        xml, assets = recolour_model_xml(xml, assets, TASKS[task].domain)
     model = mujoco.MjModel.from_xml_string(xml.decode() if isinstance(xml, bytes) else xml, assets)
     model.opt.enableflags &= ~int(mujoco.mjtEnableBit.mjENBL_ENERGY)
     if TASKS[task].model_edits:
@@ -408,16 +424,25 @@ class EnvState(struct.PyTreeNode):
     # int32: MuJoCo Warp's overflow bits that dropped something (contacts, constraint rows) this episode, OR-ed
     # over its steps (`DROPPED_OVERFLOWS`; always 0 with MJX's JAX physics)
     overflow: jax.Array
+    # int32: the natural-video background's frame index of this world (`MJXEnv(video_frames=T)`; None without
+    # one): drawn at random in [0, T) at the world's first reset, one on per agent step and per reset, wrapping
+    # at T, never rewound at an episode's end (dm-control's `NaturalVideoBackground.index`)
+    bg_frame: jax.Array | None = None
 
 
 class MJXEnv:
     """N-world-ready MJX version of a dm-control task (pure `reset` / `step` / `auto_reset`; vmap for N)."""
 
-    def __init__(self, task: str, action_repeat: int | None = None, physics: str = "jax", worlds: int = 1):
+    def __init__(self, task: str, action_repeat: int | None = None, physics: str = "jax", worlds: int = 1,
+                 video_frames: int = 0, recolour: bool | None = None):
         """`worlds`: the most worlds one call steps together (the size of the caller's vmap). Warp physics only:
         the worlds of one Warp call share one contact buffer, so it is sized for this many (MJX's default holds
         one world's contacts; 32 cheetah worlds stepped with it drop contacts and leave the dynamics within 25
-        agent steps). MJX's JAX physics keeps each world's contacts with the world and ignores it."""
+        agent steps). MJX's JAX physics keeps each world's contacts with the world and ignores it.
+
+        `video_frames`: T > 0 gives every world a natural-video frame counter (`EnvState.bg_frame`, wrapping at
+        T, the length of the clip `mjx_render.composite_video` indexes) and, unless `recolour` says otherwise,
+        loads the model recoloured for the mask as the dm-control backend's ``--background video`` does."""
         ensure_gl_backend()  # before the first mujoco import (see load_model)
         import mujoco
         from mujoco import mjx
@@ -427,7 +452,11 @@ class MJXEnv:
         if int(worlds) < 1:
             raise ValueError(f"worlds must be >= 1, got {worlds}")
         self.task, self.physics, self.worlds = task, physics, int(worlds)
-        self.mj_model = load_model(task)  # refuses tasks without a definition here
+        if int(video_frames) < 0:
+            raise ValueError(f"video_frames must be >= 0, got {video_frames}")
+        self.video_frames = int(video_frames)
+        self.recolour = self.video_frames > 0 if recolour is None else bool(recolour)
+        self.mj_model = load_model(task, self.recolour)  # refuses tasks without a definition here
         self.taskdef = TASKS[task]
         self.n_sub_steps = control_sub_steps(task)
         self.model = mjx.put_model(self.mj_model)
@@ -476,9 +505,13 @@ class MJXEnv:
                                     jnp.asarray([b[1] for _, b in rand], jnp.float32))
 
     # -- pure functions ------------------------------------------------------------------------------------
-    def reset(self, key) -> EnvState:
+    def reset(self, key, bg_frame=None) -> EnvState:
         """A fresh episode from the task's reset distribution (dm-control: mj_resetData, the task's
-        initialize_episode, then mj_forward)."""
+        initialize_episode, then mj_forward).
+
+        With a video background (`video_frames` T > 0) the world's frame counter: `bg_frame` None or < 0 draws
+        a random start in [0, T) (from `key` folded, so the physics' draws are those of a clean reset); a
+        counter >= 0 (the world's previous episode) moves on one frame, mod T, as dm-control's reset does."""
         from mujoco import mjx
 
         d = mjx.make_data(self.model)
@@ -487,23 +520,40 @@ class MJXEnv:
         ts = (self.taskdef.sample_task_state(self, k_task) if self.taskdef.sample_task_state
               else jnp.zeros((0,), jnp.float32))
         return EnvState(data=mjx.forward(self.world_model(ts), d), t=jnp.zeros((), jnp.int32), task_state=ts,
-                        overflow=jnp.zeros((), jnp.int32))
+                        overflow=jnp.zeros((), jnp.int32), bg_frame=self._reset_bg_frame(key, bg_frame))
 
-    def from_dm_control(self, physics) -> EnvState:
+    def _reset_bg_frame(self, key, bg_frame):
+        if not self.video_frames:
+            return None
+        start = jax.random.randint(jax.random.fold_in(key, VIDEO_KEY_FOLD), (), 0, self.video_frames, jnp.int32)
+        if bg_frame is None:
+            return start
+        bg_frame = jnp.asarray(bg_frame, jnp.int32)
+        return jnp.where(bg_frame < 0, start, self.advance_bg_frame(bg_frame))
+
+    def advance_bg_frame(self, bg_frame):
+        """The counter one frame on, wrapping at `video_frames` (None stays None: no video)."""
+        if bg_frame is None or not self.video_frames:
+            return bg_frame
+        return (bg_frame + 1) % self.video_frames
+
+    def from_dm_control(self, physics, bg_frame: int = 0) -> EnvState:
         """The EnvState of a dm-control physics of the same task (its data, and the task state its model holds),
-        e.g. to continue one of its episodes in MJX. Host-side, not jittable."""
+        e.g. to continue one of its episodes in MJX; with a video background, at frame `bg_frame` (e.g. the
+        dm-control env's ``background.index``). Host-side, not jittable."""
         from mujoco import mjx
 
         ts = (jnp.asarray(self.taskdef.task_state_of(physics.model.ptr), jnp.float32) if self.taskdef.task_state_of
               else jnp.zeros((0,), jnp.float32))
-        return self.state_of_data(mjx.put_data(self.mj_model, physics.data.ptr), ts)
+        return self.state_of_data(mjx.put_data(self.mj_model, physics.data.ptr), ts, bg_frame)
 
-    def state_of_data(self, d, task_state) -> EnvState:
+    def state_of_data(self, d, task_state, bg_frame=0) -> EnvState:
         """The EnvState of MJX data `d` (e.g. `mjx.put_data` of a dm-control physics) with its task state: the
-        position / velocity stages computed, t = 0. Jittable and vmappable (`from_dm_control` is its host-side
-        front end)."""
+        position / velocity stages computed, t = 0 (and with a video background, frame counter `bg_frame`).
+        Jittable and vmappable (`from_dm_control` is its host-side front end)."""
         return EnvState(data=_kinematics(self.world_model(task_state), d), t=jnp.int32(0), task_state=task_state,
-                        overflow=jnp.int32(0))
+                        overflow=jnp.int32(0),
+                        bg_frame=jnp.asarray(bg_frame, jnp.int32) % self.video_frames if self.video_frames else None)
 
     def world_model(self, task_state):
         """The MJX model of one world: the shared model with its task state written in (reacher's target)."""
@@ -560,9 +610,11 @@ class MJXEnv:
 
         carry = (state.data, state.t, jnp.zeros((), jnp.float32), state.overflow)
         (d, t, reward, overflow), _ = jax.lax.scan(body, carry, None, length=self.action_repeat)
-        return state.replace(data=d, t=t, overflow=overflow), reward, t >= self.episode_env_steps
+        return (state.replace(data=d, t=t, overflow=overflow, bg_frame=self.advance_bg_frame(state.bg_frame)),
+                reward, t >= self.episode_env_steps)
 
     def auto_reset(self, state: EnvState, done, key) -> EnvState:
-        """`state` where not done, else a fresh episode drawn with `key`."""
-        fresh = self.reset(key)
+        """`state` where not done, else a fresh episode drawn with `key` (its video frame counter goes on from
+        `state`'s, one frame further, not rewound)."""
+        fresh = self.reset(key, state.bg_frame)
         return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, state)

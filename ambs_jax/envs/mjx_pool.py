@@ -38,29 +38,49 @@ def _pushed(stack, frame):
 
 
 @functools.lru_cache(maxsize=8)
-def programs(task: str, action_repeat: int | None, n_worlds: int, frame_stack: int, render, physics: str = "jax"):
+def programs(task: str, action_repeat: int | None, n_worlds: int, frame_stack: int, render, physics: str = "jax",
+             video_frames: int = 0):
     """(env, renderer, reset, step) for `n_worlds` worlds of `task`, jitted; cached, so pools of the same shapes
     (a resumed run, evaluation worlds as many as the training ones, tests) share one compilation.
     reset(keys (n,)) -> (states, stacks (n, H, W, 3k) uint8); step(states, stacks, actions (n, A), live (n,)) ->
-    (states, stacks, rewards (n,), dones (n,)); worlds not `live` stay as they are and report done."""
-    from ambs_jax.envs import mjx_env
-    from ambs_jax.envs.mjx_render import MJXRenderer
+    (states, stacks, rewards (n,), dones (n,)); worlds not `live` stay as they are and report done.
 
-    env = mjx_env.MJXEnv(task, action_repeat, physics, worlds=n_worlds)
+    `video_frames` T > 0: the natural-video background (recoloured model, `EnvState.bg_frame`): reset(keys, clip,
+    bg_frame) and step(states, stacks, actions, live, clip) take the clip (T, H, W) uint8 on the device (an
+    argument, not a constant of the program) and each world's previous counter (< 0: a random start), and
+    composite every rendered frame (`mjx_render.composite_video`)."""
+    from ambs_jax.envs import mjx_env
+    from ambs_jax.envs.mjx_render import MJXRenderer, video_observation
+
+    env = mjx_env.MJXEnv(task, action_repeat, physics, worlds=n_worlds, video_frames=video_frames)
     renderer = MJXRenderer(env, n_worlds, render)
 
-    def reset(keys):
-        states = jax.vmap(env.reset)(keys)
-        return states, _stack_of(renderer(states), frame_stack)
+    def reset(keys, clip=None, bg_frame=None):
+        states = jax.vmap(env.reset)(keys, bg_frame)
+        return states, _stack_of(video_observation(renderer(states), states, clip), frame_stack)
 
-    def step(states, stacks, actions, live):
+    def step(states, stacks, actions, live, clip=None):
         new, reward, done = jax.vmap(env.step)(states, actions)
         keep = lambda a, b: jnp.where(live.reshape(live.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
         new = jax.tree_util.tree_map(keep, new, states)  # finished evaluation worlds stay as they are
-        stacks = keep(_pushed(stacks, renderer(new)), stacks)
+        stacks = keep(_pushed(stacks, video_observation(renderer(new), new, clip)), stacks)
         return new, stacks, jnp.where(live, reward, 0.0), done | ~live
 
     return env, renderer, jax.jit(reset), jax.jit(step)
+
+
+def video_clips(cfg, size: int = 84):
+    """(training clip, evaluation clip) of `cfg`'s ``--background video`` as device arrays (T, size, size) uint8:
+    the backgrounds the dm-control backend's seed `cfg.seed` would make (`backgrounds.make_backgrounds`, the same
+    sources, disjointness check and shuffled concatenation; its first evaluation env's for evaluation). All seeds'
+    worlds share them, each world at its own frame."""
+    from ambs_jax.envs.backgrounds import make_backgrounds
+    from ambs_jax.envs.mjx_render import device_clip
+
+    kw = {} if cfg.eval_background_source is None else {"eval_source": cfg.eval_background_source}
+    train_bg, eval_bg = make_backgrounds("video", cfg.background_source, seed=cfg.seed,
+                                         allow_overlap=cfg.allow_background_overlap, image_size=size, **kw)
+    return jnp.asarray(device_clip(train_bg)), jnp.asarray(device_clip(eval_bg))
 
 
 class MJXPool:
@@ -71,17 +91,22 @@ class MJXPool:
 
         cfg = cfgs[0]
         mjx_env.check_task(cfg.task)
-        if cfg.background != "none":
-            raise ValueError(f"--env-backend mjx renders clean backgrounds only, not --background {cfg.background}; "
-                             "use --env-backend dmc for distracting backgrounds")
+        if cfg.background not in ("none", "video"):
+            raise ValueError(f"--env-backend mjx renders clean or --background video backgrounds, not --background "
+                             f"{cfg.background}; use --env-backend dmc for the skybox video")
         require_warp()
         self.n, self.e, self.k = len(cfgs), int(cfg.eval_episodes), int(frame_stack)
         self.w = int(cfg.worlds_per_seed)
         self.render_config = rc = render or render_config(cfg.task, samples_per_pixel=cfg.mjx_spp)
+        # natural video: the training and evaluation clips (disjoint, as the dm-control backend's) on the device
+        self.clips = video_clips(cfg, rc.size) if cfg.background == "video" else (None, None)
+        lengths = [0 if c is None else int(c.shape[0]) for c in self.clips]
         physics = resolve_mjx_physics(cfg.mjx_physics)
-        build = lambda n: programs(cfg.task, cfg.action_repeat, n, self.k, rc, physics)  # noqa: E731
-        self.env, _, *self._train_fns = build(self.n * self.w)
-        self._eval_fns = build(self.n * self.e)[2:]
+        build = lambda n, t: programs(cfg.task, cfg.action_repeat, n, self.k, rc, physics, t)  # noqa: E731
+        self.env, _, *self._train_fns = build(self.n * self.w, lengths[0])
+        self._eval_fns = build(self.n * self.e, lengths[1])[2:]
+        # per seed, the frame counters of its training / evaluation worlds restored from a checkpoint (None: none)
+        self._restored_frames = [[None, None] for _ in cfgs]
         self.keys = [[jax.random.key(c.seed), jax.random.key(c.seed + EVAL_SEED_OFFSET)] for c in cfgs]
         self._train = self._eval = None  # (EnvState batch, frame stacks) / EnvState batch
         self._t = 0  # agent steps since the training worlds' reset
@@ -140,15 +165,29 @@ class MJXPool:
         """(seeds * W, ...) -> (seeds, ...) for one world per seed, (seeds, W, ...) for several."""
         return x.reshape((self.n,) + ((self.w,) if self.w > 1 else ()) + x.shape[1:])
 
+    def _bg_frames(self, which: int, states, per_seed: int):
+        """The worlds' video frame counters for a reset: those of `states` (their last episode), else those a
+        checkpoint restored, else -1 (a random start); None without a video background."""
+        if self.clips[which] is None:
+            return None
+        if states is not None:
+            return states.bg_frame
+        out = np.full((self.n, per_seed), -1, np.int32)
+        for k, r in enumerate(self._restored_frames):
+            if r[which] is not None:
+                out[k] = np.resize(np.asarray(r[which], np.int32), per_seed)
+        return jnp.asarray(out.ravel())
+
     def reset(self):
-        states, stacks = self._train_fns[0](self._draw(0, self.w))
+        prev = self._bg_frames(0, None if self._train is None else self._train[0], self.w)
+        states, stacks = self._train_fns[0](self._draw(0, self.w), self.clips[0], prev)
         self._train, self._t = (states, stacks), 0
         return self._per_seed(stacks)
 
     def _step(self, actions):
         states, stacks = self._train
         actions = jnp.asarray(actions, jnp.float32).reshape((self.n * self.w, -1))
-        states, stacks, reward, done = self._train_fns[1](states, stacks, actions, self._all_live)
+        states, stacks, reward, done = self._train_fns[1](states, stacks, actions, self._all_live, self.clips[0])
         self._train = (states, stacks)
         self._t += 1
         return self._per_seed(stacks), self._per_seed(reward), self._per_seed(done)
@@ -175,7 +214,8 @@ class MJXPool:
         return obs, reward, np.full(done.shape, ends)
 
     def eval_reset(self):
-        states, stacks = self._eval_fns[0](self._draw(1, self.e))
+        prev = self._bg_frames(1, self._eval, self.e)
+        states, stacks = self._eval_fns[0](self._draw(1, self.e), self.clips[1], prev)
         self._eval = states
         return stacks.reshape((self.n, self.e) + stacks.shape[1:])
 
@@ -184,7 +224,7 @@ class MJXPool:
         m = self.n * self.e
         flat = lambda x: jnp.asarray(x).reshape((m,) + jnp.shape(x)[2:])  # noqa: E731
         states, stacks, reward, done = self._eval_fns[1](self._eval, flat(obs), flat(actions).astype(jnp.float32),
-                                                         flat(active))
+                                                         flat(active), self.clips[1])
         self._eval = states
         shape = (self.n, self.e)
         done = np.asarray(done)
@@ -194,10 +234,32 @@ class MJXPool:
                 done.reshape(shape))
 
     def get_rng_states(self) -> list:
-        return [[np.asarray(jax.random.key_data(k)).tolist() for k in ks] for ks in self.keys]
+        """Per seed [training, evaluation]: the reset key's data; with a video background a dict of it ("key")
+        and the worlds' frame counters ("bg_frame", as dm-control's env RNG state keeps its background's index)."""
+        out = []
+        for k, ks in enumerate(self.keys):
+            row = []
+            for which, key in enumerate(ks):
+                data = np.asarray(jax.random.key_data(key)).tolist()
+                if self.clips[which] is not None:
+                    states = self._train[0] if which == 0 and self._train is not None else (
+                        self._eval if which == 1 else None)
+                    per = self.w if which == 0 else self.e
+                    frames = (np.asarray(states.bg_frame).reshape(self.n, per)[k].tolist() if states is not None
+                              else self._restored_frames[k][which])
+                    data = {"key": data, "bg_frame": frames}
+                row.append(data)
+            out.append(row)
+        return out
 
     def set_rng_state(self, k: int, state) -> None:
-        self.keys[k] = [jax.random.wrap_key_data(jnp.asarray(s, jnp.uint32)) for s in state]
+        keys = []
+        for which, s in enumerate(state):
+            if isinstance(s, dict):
+                self._restored_frames[k][which] = s.get("bg_frame")
+                s = s["key"]
+            keys.append(jax.random.wrap_key_data(jnp.asarray(s, jnp.uint32)))
+        self.keys[k] = keys
 
     def close(self):
         self._train = self._eval = None

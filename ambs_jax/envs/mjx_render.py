@@ -239,3 +239,48 @@ class MJXRenderer:
         img = mjx.get_rgb(ctx, 0, rgb)  # (N, H, W, 3) float32 in [0, 1]
         return jnp.clip(jnp.round(img * 255.0), 0, 255).astype(jnp.uint8).reshape(
             self.n_worlds, self.config.size, self.config.size, 3)
+
+
+# -- natural-video background ("video" mode) on the device -------------------------------------------------------
+
+
+def composite_video(pixels, background) -> jax.Array:
+    """DBC's natural-video mask on the device: every pixel of `pixels` (..., H, W, 3) uint8 whose blue channel is
+    strictly the largest (B > G and B > R; a tie keeps the pixel) becomes the background's pixel. `background`:
+    (..., H, W) grayscale, put in all three channels (the dm-control path's clip frames are gray replicated over
+    3 channels), or (..., H, W, 3) colour; uint8, same leading axes and size. Bit for bit
+    `backgrounds.composite_mask` of the same frame and background frame (uint8 comparisons and a select: no
+    arithmetic, so no rounding to match)."""
+    pixels = jnp.asarray(pixels)
+    background = jnp.asarray(background, pixels.dtype)
+    if background.ndim == pixels.ndim - 1:
+        background = background[..., None]
+    r, g, b = pixels[..., 0], pixels[..., 1], pixels[..., 2]
+    mask = (b > g) & (b > r)
+    return jnp.where(mask[..., None], jnp.broadcast_to(background, pixels.shape), pixels)
+
+
+def background_frames(clip, bg_frame) -> jax.Array:
+    """Each world's background frame: `clip` (T, H, W[, 3]) uint8 on the device, indexed by the worlds' frame
+    counters `bg_frame` (N,) int32 (`EnvState.bg_frame`) -> (N, H, W[, 3])."""
+    return jnp.take(jnp.asarray(clip), jnp.asarray(bg_frame, jnp.int32), axis=0, mode="wrap")
+
+
+def video_observation(pixels, states, clip) -> jax.Array:
+    """Rendered `pixels` (N, H, W, 3) of worlds `states` with their video background composited (`clip` None:
+    the pixels as they are)."""
+    if clip is None:
+        return pixels
+    return composite_video(pixels, background_frames(clip, states.bg_frame))
+
+
+def device_clip(background) -> np.ndarray:
+    """The frames of a dm-control-backend `backgrounds.NaturalVideoBackground` as the clip array the device
+    indexes: (T, H, W) uint8 when grayscale (its frames are one gray channel repeated three times: channel 0 is
+    the frame exactly), else (T, H, W, 3). Host array; `jnp.asarray` it once to keep it on the device."""
+    frames = np.asarray(background.frames)
+    if frames.ndim == 4 and getattr(background, "grayscale", False):
+        if not (np.array_equal(frames[..., 0], frames[..., 1]) and np.array_equal(frames[..., 0], frames[..., 2])):
+            raise ValueError("a grayscale background's frames must repeat one channel three times")
+        return np.ascontiguousarray(frames[..., 0])
+    return np.ascontiguousarray(frames)
