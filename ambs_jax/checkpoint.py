@@ -40,9 +40,11 @@ class Checkpointer:
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
 
-    def save(self, step: int, state, loop: dict, replay=None, min_free_bytes: int = 0) -> None:
-        """Write checkpoint `step` (a no-op if it exists: same step, same state)."""
-        if step in self.manager.all_steps():
+    def save(self, step: int, state, loop: dict, replay=None, min_free_bytes: int = 0, overwrite: bool = False) -> None:
+        """Write checkpoint `step` (a no-op if it exists: same step, same state; `overwrite`: replace it, for a
+        checkpoint of the same agent step that has moved on, as one written inside the catch-up updates)."""
+        exists = step in self.manager.all_steps()
+        if exists and not overwrite:
             return
         free = shutil.disk_usage(self.directory).free
         if free < min_free_bytes:
@@ -50,6 +52,8 @@ class Checkpointer:
                 f"only {free / 2**30:.2f} GiB free on the disk of {self.directory}, a checkpoint needs about "
                 f"{min_free_bytes / 2**30:.2f} GiB: free some space or pass --no-save-replay; the last complete "
                 f"checkpoint (step {self.latest_step()}) is kept")
+        if exists:
+            self.manager.delete(step)
         items = {"state": ocp.args.StandardSave(state), "loop": ocp.args.JsonSave(loop)}
         if replay is not None:
             items["replay"] = ocp.args.StandardSave(replay)

@@ -479,8 +479,9 @@ def _released_on_error(pool, ckpts):
 def restore_seeds(ckpts, state, buffer, placement, pool, np_rngs, last_eval, save_replay: bool):
     """Each seed's latest checkpoint into the stacked `state` / `buffer`, its env RNGs into `pool`, its host RNG
     into `np_rngs` and its last eval return into `last_eval` -> (state, buffer, loop of seed 0, whether every
-    checkpoint held a replay)."""
-    restored_all, loop = True, None
+    checkpoint held a replay). A checkpoint written by a stop inside the catch-up: the loop's "catchup" is the
+    list of the seeds' entries (see `pending_catchup`)."""
+    restored_all, loop, catchups = True, None, []
     for k, ck in enumerate(ckpts):
         s_k, loop_k, r_k = ck.restore(seed_abstract(state, placement),
                                      seed_abstract(buffer, placement) if save_replay else None)
@@ -491,21 +492,65 @@ def restore_seeds(ckpts, state, buffer, placement, pool, np_rngs, last_eval, sav
         pool.set_rng_state(k, (loop_k["env_rng"], loop_k["eval_rng"]))
         np_rngs[k].bit_generator.state = loop_k["np_rng"]
         last_eval[k] = loop_k.get("last_eval_return")
+        catchups.append(loop_k.get("catchup"))
         if k == 0:
             loop = {key: v for key, v in loop_k.items() if key not in PER_SEED_LOOP_KEYS}
         del s_k, r_k
+    if catchups[0] is not None:
+        loop["catchup"] = catchups
     return state, buffer, loop, restored_all
+
+
+def pending_catchup(loop, restored_all: bool, placement):
+    """The catch-up a resumed run must finish first, or None. Its checkpoint was written by a stop between the
+    catch-up updates that begin an episode: it holds the updates done, each seed's action of that agent step
+    (chosen before the catch-up, by the policy as it was then) and its metric sums so far, and the env RNGs of
+    before the episode's reset (the replay already holds the reset frame). -> {"done", "action" (N, ...) float32,
+    "acc": the sums, on the device}. Without the replay (the run refills it first) the catch-up starts afresh."""
+    per_seed = loop.pop("catchup", None)
+    if not per_seed or not restored_all:
+        return None
+    acc = {name: jnp.asarray([p["acc"][name] for p in per_seed], jnp.int32 if name == "n_updates" else jnp.float32)
+           for name in per_seed[0]["acc"]}
+    return {"done": int(per_seed[0]["done"]), "action": np.asarray([p["action"] for p in per_seed], np.float32),
+            "acc": placement.put(acc)}
+
+
+def seed_loop_state(loop: dict, k: int, rngs, np_rng, last_eval_k, catchup=None, sums=None) -> dict:
+    """Seed k's checkpointed loop state: the shared `loop`, its env (rngs: (train, eval)) and host RNG states and
+    last eval return; with `catchup` (a stop between catch-up updates: (updates done, the step's actions (N, ...),
+    ...)) and `sums` (the metric sums so far, on the host), what `pending_catchup` reads back."""
+    out = dict(loop, env_rng=rngs[0], eval_rng=rngs[1], np_rng=np_rng.bit_generator.state,
+               last_eval_return=last_eval_k, mid_episode=False)
+    if catchup is not None:
+        out["catchup"] = {"done": catchup[0], "action": np.asarray(catchup[1])[k].tolist(),
+                          "acc": {name: v[k].item() for name, v in sums.items()}}
+    return out
+
+
+def open_pool(cfgs, workers: bool | None, check_seed_phase: bool):
+    """`make_pool`, then (a fresh run) refuse a seed phase that takes the whole budget: only the pool knows the
+    action repeat for sure (the task's preset when unset)."""
+    pool = make_pool(cfgs, workers)
+    if check_seed_phase:
+        with _released_on_error(pool, []):
+            cfgs[0].check_seed_phase(pool.spaces()[0])
+    return pool
 
 
 # ----------------------------------------------------------------------------------------------------------
 # the loop
 # ----------------------------------------------------------------------------------------------------------
 class _Stop:
-    """SIGINT / SIGTERM -> checkpoint and exit cleanly at the next agent step."""
+    """SIGINT / SIGTERM. The first asks for a clean stop: the loop checkpoints and exits at the end of the
+    episode in progress (at most 1,000 env steps away), or between the catch-up updates that begin an episode,
+    so a resume continues exactly. A second one stops at once (KeyboardInterrupt), keeping the last checkpoint."""
 
-    def __init__(self):
+    def __init__(self, say=print):
         self.signal = None
+        self.say = say
         self._old = {}
+        self._noted = False
 
     def __enter__(self):
         for s in (signal.SIGINT, signal.SIGTERM):
@@ -516,17 +561,115 @@ class _Stop:
         return self
 
     def _handle(self, signum, frame):
+        name = signal.Signals(signum).name
         if self.signal is not None:  # second signal: give up at once
+            print(f"\n[run] received a second {name}: stopping at once; the last checkpoint is kept", flush=True)
             raise KeyboardInterrupt
         self.signal = signum
-        print(f"\n[run] received {signal.Signals(signum).name}: checkpointing and stopping ...", flush=True)
+        print(f"\n[run] received {name}: checkpointing and stopping at the end of this episode (in a catch-up that "
+              f"begins one: after the update in progress); send it again to stop at once, keeping the last "
+              f"checkpoint", flush=True)
+
+    def note(self, text: str) -> None:
+        """Say once how far the clean stop is."""
+        if not self._noted:
+            self._noted = True
+            self.say(text)
+
+    def episode_left(self, agent_steps: int, spa: int) -> None:
+        """If a stop was asked for: say (once) that it comes at this episode's end, `agent_steps` away."""
+        if self.signal is not None:
+            self.note(f"[run] stopping at this episode's end, {agent_steps:,} agent steps ({agent_steps * spa:,} env "
+                      "steps) away")
 
     def __exit__(self, *exc):
         for s, h in self._old.items():
             signal.signal(s, h)
 
 
-PER_SEED_LOOP_KEYS = ("env_rng", "eval_rng", "np_rng", "last_eval_return")
+class _Progress:
+    """The run's tqdm bar (nothing without `enabled`): env frames done, the phase in its postfix (seed, catch-up
+    k/N, learning, eval) and the rate of the current phase only. The rate restarts when the phase changes (the
+    seed phase's random actions run many times faster than learning), and the seed and catch-up phases show no
+    ETA (their rates say nothing of the learning phase's)."""
+
+    NO_ETA = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]"
+
+    def __init__(self, enabled: bool, total: int, initial: int, desc: str, file=None):
+        self.bar, self.work, self.stats, self.shown = None, None, {}, None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, unit="frame", dynamic_ncols=True, desc=desc,
+                            mininterval=1.0, file=file)
+
+    def set_phase(self, phase: str, detail: str | None = None) -> None:
+        """Show `phase` (detail: its text, e.g. "catch-up 10/1000"); seed, catch-up and learning restart the
+        rate when they begin, eval keeps it (its time is part of the learning phase's)."""
+        b = self.bar
+        if b is None or self.shown == (phase, detail):  # called every learning step: draws only a change
+            return
+        self.shown = (phase, detail)
+        if phase != "eval" and phase != self.work:
+            from tqdm.std import EMA
+
+            self.work = phase
+            b.bar_format = None if phase == "learning" else self.NO_ETA
+            b._ema_dn, b._ema_dt = EMA(b.smoothing), EMA(b.smoothing)  # tqdm's rate: these EMAs, else n / elapsed
+            b.initial = b.last_print_n = b.n
+            b.last_print_t = b._time()
+        b.set_postfix({"phase": detail or phase}, **self.stats)  # the phase first
+
+    def set_stats(self, **stats) -> None:
+        self.stats, self.shown = stats, None
+        if self.bar is not None:
+            self.set_phase(self.work or "learning")
+
+    def advance(self, frames: int) -> None:
+        if self.bar is not None:
+            self.bar.update(frames)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _catch_up(step_fn, state, buffer, acc, schedule_step: int, done: int, total: int, batch_size: int, stop,
+              progress, stoppable: bool):
+    """Catch-up updates `done`..`total`-1, all at `schedule_step`. Dispatch runs ahead of the device and a
+    signal handler runs only between Python bytecodes, so the host waits for the device about every 0.5 s
+    (at most CATCHUP_POLL updates) to show the progress and look for a stop. Returns (state, acc, updates done):
+    fewer than `total` when a stop came and the catch-up may stop there (`stoppable`: it began an episode, so
+    a resume can redo the reset); one that began mid-episode runs to its end first (the stop is at the episode's)."""
+    poll, sched = 1, jnp.int32(schedule_step)
+    while done < total:
+        t0, k = time.time(), min(poll, total - done)
+        for _ in range(k):
+            state, acc = step_fn(state, buffer, acc, sched, batch_size=batch_size)
+        wait_ready(acc)
+        done += k
+        per = (time.time() - t0) / k
+        poll = max(1, min(CATCHUP_POLL, int(0.5 / max(per, 1e-9))))
+        progress.set_phase("catch-up", f"catch-up {done}/{total} ({per:.2g} s/update)")
+        if stop.signal is not None and done < total:
+            if stoppable:
+                break
+            stop.note(f"[run] this catch-up began mid-episode: its {total - done:,} remaining updates run first, "
+                      "then the episode's steps; send the signal again to stop at once")
+    return state, acc, done
+
+
+PER_SEED_LOOP_KEYS = ("env_rng", "eval_rng", "np_rng", "last_eval_return", "catchup")
+
+
+def wait_ready(tree, poll_s: float = 1e-3):
+    """Wait for the device arrays of `tree` in short sleeps, not in one blocking call: Python runs a signal
+    handler only between bytecodes, so while block_until_ready waits (an update of the full network takes
+    ~20 s on a 2-core CPU) a SIGINT would go unanswered until it returns."""
+    leaves = [x for x in jax.tree_util.tree_leaves(tree) if isinstance(x, jax.Array)]
+    while not all(x.is_ready() for x in leaves):
+        time.sleep(poll_s)
+    return tree
 
 
 def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = False, stop_after: int | None = None,
@@ -577,7 +720,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                           + ", ".join(f"{d}: {s}" for d, s in zip(dirs, latest)) + "): resume them one by one")
 
     try:
-        pool = make_pool(cfgs, env_workers)
+        pool = open_pool(cfgs, env_workers, check_seed_phase=resume is None)
     except BaseException:
         for ck in ckpts:
             ck.close()
@@ -629,16 +772,19 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     loop = {"agent_step": 0, "episode": 0, "next_eval": cfg.eval_every if cfg.eval_every else NEVER,
             "next_checkpoint": cfg.checkpoint_every if cfg.checkpoint_every else NEVER,
             "mid_episode": False, "wall_time": 0.0}
+    pending = None  # a catch-up that a stop interrupted, to finish first
     if resume is not None and latest[0] is not None:
         with _released_on_error(pool, ckpts):  # a damaged checkpoint is refused before config.json changes
             state, buffer, loop, restored_all = restore_seeds(ckpts, state, buffer, placement, pool, np_rngs,
                                                               last_eval, cfg.save_replay)
+        pending = pending_catchup(loop, restored_all, placement)
         if not restored_all:
             say("[run] checkpoint holds no replay: refilling it with seed_steps random actions before learning")
             loop["refill_until"] = loop["agent_step"] + seed_agent_steps
         say(f"[run] resumed from {where} at agent step {loop['agent_step']:,} "
             f"(env step {loop['agent_step'] * spa:,})" + (" (mid-episode: starting a new episode)"
-                                                        if loop.get("mid_episode") else ""))
+                                                        if loop.get("mid_episode") else "")
+            + (f", {pending['done']:,} catch-up updates done" if pending else ""))
     elif resume is not None:
         say(f"[run] {where} has no complete checkpoint yet: starting from scratch")
     for d, c in zip(dirs, cfgs):  # only now: every input, the checkpoints included, has been read and checked
@@ -655,16 +801,23 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     tbs = [TensorBoard(d / "tb") for d in dirs]
     need = replay.nbytes(capacity, frame_shape, action_dim, max_episode, stride=W) if cfg.save_replay else 0
 
-    def checkpoint(mid_episode=False):
-        rngs = pool.get_rng_states()
+    def checkpoint(catchup=None):
+        """Every live seed's checkpoint at this agent step. `catchup`: a stop between the catch-up updates that
+        begin an episode: (updates done, this step's actions, the env RNG states of before the episode's reset),
+        kept with the metric sums so far (see `pending_catchup`), replacing a checkpoint of the same step."""
+        tc = time.time()
+        rngs = pool.get_rng_states() if catchup is None else catchup[2]
+        sums = None if catchup is None else jax.device_get(acc)
         for k in np.flatnonzero(alive):
-            loop_k = dict(loop, env_rng=rngs[k][0], eval_rng=rngs[k][1], np_rng=np_rngs[k].bit_generator.state,
-                          last_eval_return=last_eval[k], mid_episode=mid_episode)
+            loop_k = seed_loop_state(loop, k, rngs[k], np_rngs[k], last_eval[k], catchup, sums)
             ckpts[k].save(loop["agent_step"], seed_local(state, k), loop_k,
-                          seed_local(buffer, k) if cfg.save_replay else None, min_free_bytes=int(1.1 * need) + (64 << 20))
+                          seed_local(buffer, k) if cfg.save_replay else None, min_free_bytes=int(1.1 * need) + (64 << 20),
+                          overwrite=catchup is not None)
+        totals["checkpoint_s"] += time.time() - tc
 
     def run_eval():
         t = time.time()
+        bar.set_phase("eval")
         returns, frames = evaluate(state, pool, record=cfg.video, act=act_eval_fn)
         env_step = loop["agent_step"] * spa
         for k in np.flatnonzero(alive):
@@ -683,24 +836,28 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
             per = returns[alive].mean(1)
             say(f"[eval] env step {env_step:,}: return {per.mean():.1f} ± {per.std():.1f} over {len(per)} seeds "
                 f"({' '.join(f'{x:.0f}' for x in per)}) ({time.time() - t:.1f} s)")
+        totals["eval_s"] += time.time() - t
+        bar.set_phase(bar.work or "seed")
 
     def write_timings():
         for k in np.flatnonzero(alive):
             write_timing(dirs[k], cfgs[k], ar, totals, time.time() - session_start, n_seeds=n,
                          env_report=pool.env_report(k) if hasattr(pool, "env_report") else None)
 
-    def stop_now(mid_episode: bool, why: str | None = None):
+    def stop_now(why: str | None = None, catchup=None):
         """An early stop: checkpoint, timing.json for this session so far, and say why (default: a signal)."""
-        checkpoint(mid_episode=mid_episode)
+        loop["wall_time"] = time.time() - wall0
+        checkpoint(catchup)
         write_timings()
-        say(why or f"[run] checkpoint written at agent step {loop['agent_step']:,}; resume with --resume {where}")
+        say(why or f"[run] checkpoint written at agent step {loop['agent_step']:,}" + (f" ({catchup[0]:,} of "
+            f"{catchup_n:,} catch-up updates done)" if catchup else "") + f"; resume with --resume {where}")
         return dirs[0] if n == 1 else dirs
 
     def mean_last_eval():
         xs = [x for x, a in zip(last_eval, alive) if a and x is not None]
         return float(np.mean(xs)) if xs else None
 
-    acc = zero_acc(names, n, placement)
+    acc = zero_acc(names, n, placement) if pending is None else pending["acc"]
     totals = {"env_s": 0.0, "learner_wait_s": 0.0, "eval_s": 0.0, "checkpoint_s": 0.0, "agent_steps": 0,
               "steady_fps": [], "steady_env_ms": [], "steady_learner_ms": []}
     t_env = t_learn = 0.0
@@ -709,16 +866,12 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     t_start_episode = time.time()
     wall0 = time.time() - loop["wall_time"]
     session_start = time.time()
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total_agent_steps * spa, initial=loop["agent_step"] * spa, unit="frame", dynamic_ncols=True,
-                   desc=cfg.task + (f" x{n} seeds" if n > 1 else ""), mininterval=1.0)
-
-    obs = pool.reset()
-    buffer = replay.start_episode_n(buffer, obs[..., -3:])
-    catchup = cfg.seed_steps if cfg.catchup_updates is None else cfg.catchup_updates
+    bar = _Progress(progress, total_agent_steps * spa, loop["agent_step"] * spa,
+                    cfg.task + (f" x{n} seeds" if n > 1 else ""))
+    before_reset, obs = pool.get_rng_states(), pool.reset()  # the RNGs: for a stop in a catch-up beginning it
+    if pending is None:  # else the checkpoint's replay already holds this reset frame
+        buffer = replay.start_episode_n(buffer, obs[..., -3:])
+    catchup_n = cfg.seed_steps if cfg.catchup_updates is None else cfg.catchup_updates
     learn_from = max(seed_agent_steps, loop.get("refill_until", 0))
     act_fn = explore_fn if W == 1 else explore_worlds_fn
     # the mjx backend keeps actions and rewards on the device, so the host queues agent steps without waiting
@@ -728,57 +881,54 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     masked = jnp.where if on_device else np.where
     rand_shape = (action_dim,) if W == 1 else (W, action_dim)
     try:
-        with _Stop() as stop:
+        with _Stop(say) as stop:
             if loop["agent_step"] == 0 and cfg.eval_every > 0:
                 run_eval()  # the untrained policy, at env step 0 (as the released code)
+            bar.set_phase("seed" if loop["agent_step"] < learn_from else "learning")
             while loop["agent_step"] < total_agent_steps:
                 step = loop["agent_step"]
                 t0 = time.time()
                 if step < learn_from:
                     action = np.stack([r.uniform(-1.0, 1.0, rand_shape).astype(np.float32) for r in np_rngs])
                 else:
-                    action = act_fn(state, obs, k_act, step)
-                    if not on_device:
-                        action = np.asarray(action)
-                    n_up = catchup if (step == learn_from and catchup > 0) else per_step
-                    sched = jnp.int32(step)
-                    if loop.get("catchup_remaining"):  # a catch-up interrupted by a signal: finish it first
-                        for _ in range(loop.pop("catchup_remaining")):
-                            state, acc = step_fn(state, buffer, acc, jnp.int32(loop["catchup_step"]),
-                                                    batch_size=cfg.batch_size)
-                    for i in range(n_up):
-                        if n_up > 1 and i % CATCHUP_POLL == 0 and i:
-                            jax.block_until_ready(acc)  # stay responsive to SIGINT/SIGTERM in a long catch-up
-                            if stop.signal is not None:
-                                loop["catchup_remaining"], loop["catchup_step"] = n_up - i, step
-                                break
-                        state, acc = step_fn(state, buffer, acc, sched, batch_size=cfg.batch_size)
+                    action = act_fn(state, obs, k_act, step) if pending is None else pending["action"]
+                    if not on_device:  # waited for in sleeps only where a step is slow (CPU): a signal is seen
+                        action = np.asarray(wait_ready(action) if t_learn > 0.2 * ep_steps else action)
+                    if step == learn_from and catchup_n > 0:
+                        state, acc, done_up = _catch_up(step_fn, state, buffer, acc, step, pending["done"] if pending
+                                                        else 0, catchup_n, cfg.batch_size, stop, bar, ep_steps == 0)
+                        pending = None
+                        if done_up < catchup_n:
+                            totals["learner_wait_s"] += time.time() - t0
+                            return stop_now(catchup=(done_up, action, before_reset))
+                    else:
+                        for _ in range(per_step):
+                            state, acc = step_fn(state, buffer, acc, jnp.int32(step), batch_size=cfg.batch_size)
+                    bar.set_phase("learning")
                 if not alive.all():  # a diverged seed's NaN actions would upset its simulator
                     action = masked(alive.reshape((n,) + (1,) * (action.ndim - 1)), action, 0.0).astype(np.float32)
                 t1 = time.time()
                 obs, reward, done = env_step_fn(action)
                 t2 = time.time()
                 buffer = replay.add_n(buffer, action, reward.astype(np.float32), obs[..., -3:])
-                t_learn += t1 - t0
-                t_env += t2 - t1
+                t_learn, t_env = t_learn + t1 - t0, t_env + t2 - t1
+                totals["learner_wait_s"] += t1 - t0
+                totals["env_s"] += t2 - t1
                 totals["agent_steps"] += 1
                 ep_return = ep_return + reward  # a device array with the mjx backend, fetched at the episode's end
                 ep_steps += 1
                 loop["agent_step"] = step + 1
-                if bar is not None:
-                    bar.update(spa)
+                bar.advance(spa)
                 if done.any() and not done.all():
                     raise RuntimeError("the seeds' episodes ended at different steps: several seeds in one process "
                                        "need fixed-length episodes (every dm-control task has them)")
-                if stop.signal is not None and not done.all():  # at an episode's end: log the episode first
-                    loop["wall_time"] = time.time() - wall0
-                    return stop_now(mid_episode=True)
                 if not done.all():
+                    stop.episode_left(max_episode - ep_steps, spa)  # a stop waits for the episode's end
                     continue
                 # ------------------------------ episode end ------------------------------------------
                 env_step = loop["agent_step"] * spa
                 loop["wall_time"] = time.time() - wall0
-                m = jax.device_get(acc)
+                m = jax.device_get(wait_ready(acc))  # with the mjx backend: the episode's queued steps
                 ep_return = np.asarray(ep_return, np.float64)
                 n_done = int(m.pop("n_updates")[0])
                 dt = time.time() - t_start_episode
@@ -799,8 +949,6 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                                   "last_checkpoint": ckpts[k].latest_step()}
                         (dirs[k] / "divergence.json").write_text(json.dumps(report, indent=2))
                         diverged[k] = bad
-                totals["env_s"] += t_env
-                totals["learner_wait_s"] += t_learn
                 if n_done == ep_steps * per_step:  # a steady-state episode: per_step updates per agent step, no catch-up
                     totals["steady_fps"].append(shared["fps"])
                     totals["steady_env_ms"].append(shared["env_ms"])
@@ -813,42 +961,36 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                     if not alive.any():
                         raise DivergenceError(msg if n == 1 else f"seed {cfgs[k].seed}, the last one left: {msg}")
                     say(f"[run] seed {cfgs[k].seed} diverged and is dropped (the other seeds go on): {msg}")
-                if bar is not None:
-                    last = mean_last_eval()
-                    bar.set_postfix(ret=f"{ep_return[alive].mean():.0f}", eval="-" if last is None else f"{last:.0f}",
-                                    fps=f"{shared['fps'] * alive.sum():.0f}")
+                last = mean_last_eval()
+                bar.set_stats(ret=f"{ep_return[alive].mean():.0f}", eval="-" if last is None else f"{last:.0f}",
+                              fps=f"{shared['fps'] * alive.sum():.0f}")
                 loop["episode"] += W
                 acc = zero_acc(names, n, placement)
                 t_env = t_learn = 0.0
                 ep_return, ep_steps = np.zeros(per_env), 0
                 if env_step >= loop["next_eval"]:
-                    te = time.time()
                     run_eval()
-                    totals["eval_s"] += time.time() - te
                     loop["next_eval"] = (env_step // cfg.eval_every + 1) * cfg.eval_every if cfg.eval_every else NEVER
                 if env_step >= loop["next_checkpoint"]:
-                    tc = time.time()
                     checkpoint()
-                    totals["checkpoint_s"] += time.time() - tc
                     loop["next_checkpoint"] = (env_step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
                 if stop.signal is not None and loop["agent_step"] < total_agent_steps:
-                    return stop_now(mid_episode=False)
+                    return stop_now()
                 if stop_after is not None and env_step >= stop_after and loop["agent_step"] < total_agent_steps:
-                    return stop_now(mid_episode=False, why=f"[run] stopped after {env_step:,} env steps "
-                                                            f"(--stop-after); resume with --resume {where}")
+                    return stop_now(f"[run] stopped after {env_step:,} env steps (--stop-after: at the first "
+                                    f"episode end at or past {stop_after:,}); resume with --resume {where}")
                 t_start_episode = time.time()
-                obs = pool.reset()
+                before_reset, obs = pool.get_rng_states(), pool.reset()
                 buffer = replay.start_episode_n(buffer, obs[..., -3:])
             # ------------------------------ end of run ---------------------------------------------------
             first_alive = int(np.flatnonzero(alive)[0])
             if eval_csv_last_step(dirs[first_alive]) != loop["agent_step"] * spa:
                 run_eval()
             loop["wall_time"] = time.time() - wall0
-            checkpoint(mid_episode=False)
+            checkpoint()
             write_timings()
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
         for tb in tbs:
             tb.close()
         for ck in ckpts:

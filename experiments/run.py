@@ -50,7 +50,7 @@ def _task_flags(a, d) -> None:
            "vmap (one batched graph with grouped convolutions: slower, see results/README.md)")
     a("--env-backend", choices=ENV_BACKENDS,
       help="dmc (default: dm-control physics + OpenGL, the paper's pictures) or mjx (MJX / Warp physics + Warp ray "
-           "tracing, every world on the device, frames straight into the device replay; clean backgrounds; "
+           "tracing, every world on the device, frames straight into the device replay; clean or --background video; "
            "needs pip install 'ambs_jax[mjx]'; README says how its pictures differ)")
     a("--mjx-spp", type=int, metavar="N",
       help="mjx backend: N x N rays per pixel (default 3, the preset chosen to match dm-control's pictures; 1 is "
@@ -120,8 +120,10 @@ def _run_flags(a, d) -> None:
     a("--batch-size", type=int, help=f"batch size (default {d.batch_size})")
     a("--capacity", type=int, help=f"replay capacity in transitions (default {d.capacity:,}; capped at the run's "
                                    "agent steps)")
-    a("--seed-steps", type=int, help=f"transitions of random actions before learning (default {d.seed_steps}; "
-                                     "agent steps of one world)")
+    a("--seed-steps", type=int, help=f"random-action steps before learning starts, in AGENT steps, not env steps "
+                                     f"(default {d.seed_steps:,}, the released code's; 1,000 = 4,000 env steps on "
+                                     "cheetah_run, 8,000 on cartpole_swingup; of one world); a seed phase that "
+                                     "takes the whole --env-steps budget is refused")
     a("--eval-every", type=int, help=f"environment steps between evaluations (default {d.eval_every:,}; 0: only "
                                      "at the end)")
     a("--eval-episodes", type=int, help=f"deterministic evaluation episodes (default {d.eval_episodes})")
@@ -149,7 +151,10 @@ def _session_flags(a, d) -> None:
       help="continue the run in RUN_DIR from its latest checkpoint (same config; --env-steps may be raised); a "
            "multi-seed group directory or several run directories continue together in one process")
     a("--stop-after", type=int, metavar="ENV_STEPS",
-      help="checkpoint and exit after this many env steps in total (split a long run into jobs; --resume it)")
+      help="checkpoint and exit after this many env steps in total (split a long run into jobs; --resume it); "
+           "a value inside an episode stops at that episode's end (the first episode end at or past it), so a "
+           "resume continues exactly. SIGINT/SIGTERM stop the same way (a second one stops at once, keeping "
+           "the last checkpoint)")
     a("--no-progress", dest="progress", action="store_false", help="no progress bar")
     a("--compile-cache", metavar="DIR | off",
       help="keep XLA's compiled programs in DIR, so a later run of the same shapes (a resume, another seed, the "
@@ -248,6 +253,8 @@ def main(argv=None) -> int:
         training.train(cfg, resume=resume, progress=ns.get("progress", True), stop_after=ns.get("stop_after"),
                        seeds=seeds, env_workers=tri[ns.get("env_workers", "auto")],
                        shard_seeds=tri[ns.get("shard_seeds", "auto")], seed_update=ns.get("seed_update", "unroll"))
+    except KeyboardInterrupt:  # a second SIGINT/SIGTERM: stopped at once, the last checkpoint kept (said already)
+        return 130
     except (UnknownTaskError, GLBackendError, training.ResumeError, training.DivergenceError, ValueError,
             MemoryError, FileExistsError, CheckpointError,
             BackgroundSourceError, WarpUnavailableError) as e:

@@ -176,12 +176,16 @@ def test_sigterm_checkpoints_exits_cleanly_and_resumes(tmp_path, driver):
     assert rc == 0, out
     assert "received SIGTERM" in out and f"resume with --resume {d}" in out, out
     stopped_at = complete_steps(d)[-1]
-    # the stop's own checkpoint: mid-episode, or the periodic one at 20 if the signal landed right after it
-    assert stopped_at >= 20
+    # the stop waits for the episode's end (20 agent steps an episode): its checkpoint is at one, that episode
+    # logged, so no row is lost and no step is counted twice
+    assert stopped_at >= 20 and stopped_at % 20 == 0
     rows_at_stop = csv_env_steps(d / "train.csv")
-    assert rows_at_stop and rows_at_stop[-1] <= 2 * stopped_at
+    assert rows_at_stop and rows_at_stop[-1] == 2 * stopped_at
+    _, _, loop = restore_final(d, cfg)
+    assert loop["agent_step"] == stopped_at and not loop["mid_episode"]
     timing = json.loads((d / "timing.json").read_text())  # a stopped session still says where its time went
     assert timing["agent_steps"] == stopped_at and timing["wall_s"] > 0
+    assert timing["env_s"] > 0 and timing["checkpoint_s"] > 0, timing
 
     training.train(cfg, resume=d, progress=False, quiet=True)
     train = read_csv(d / "train.csv")
@@ -297,7 +301,7 @@ def test_cli_refuses_non_integer_budget(capsys):
 
 
 def test_resume_refuses_a_run_of_another_version(tmp_path, capsys):
-    cfg = tiny(tmp_path, env_steps=40, checkpoint_every=40)  # seed phase only: no update is compiled
+    cfg = tiny(tmp_path, env_steps=40, seed_steps=19, catchup_updates=1, checkpoint_every=40)  # 1 + 1 updates
     d = training.train(cfg, progress=False, quiet=True)
     conf = json.loads((d / "config.json").read_text())
     assert conf["ambs_jax_version"] == ambs_jax.__version__
@@ -324,8 +328,9 @@ def test_full_disk_refuses_checkpoint_and_keeps_the_last(tmp_path, monkeypatch, 
         return usage if len(calls) == 1 else usage._replace(free=0)
 
     monkeypatch.setattr(checkpoint_mod.shutil, "disk_usage", disk_usage)
-    # seed phase only (40 env steps an episode, checkpoints at agent steps 20 and 40): nothing compiled
-    argv = ["--task", "synthetic", "--env-steps", "80", "--seed-steps", "40", "--batch-size", "8",
+    # 40 env steps an episode, checkpoints at agent steps 20 and 40; learning from agent step 39 (a seed phase
+    # that takes the whole budget is refused)
+    argv = ["--task", "synthetic", "--env-steps", "80", "--seed-steps", "39", "--batch-size", "8",
             "--checkpoint-every", "40", "--eval-every", "0", "--eval-episodes", "1", "--episode-agent-steps", "20",
             "--log-dir", str(tmp_path), "--run-name", "r", "--no-progress", "--no-video"]
     assert run.main(argv) == 2
@@ -514,7 +519,8 @@ def test_damaged_checkpoint_without_an_earlier_one_says_start_afresh(tmp_path):
 
 def test_signal_during_the_catch_up_is_honoured_and_resume_finishes_it(tmp_path, monkeypatch):
     """A SIGTERM in the middle of the 1,000-style catch-up stops within CATCHUP_POLL updates; the resumed run
-    does the remaining catch-up updates, so the total update count is the uninterrupted one."""
+    does the remaining catch-up updates, so the total update count is the uninterrupted one (exactness of the
+    logs and parameters: tests/test_stops.py)."""
     import signal as _signal
 
     from ambs_jax import training as T
