@@ -19,16 +19,10 @@ import os
 
 import numpy as np
 
+from experiments.show_backgrounds import raw_render
+
 TASKS = ("cheetah_run", "walker_walk", "cartpole_swingup", "finger_spin")
 COLUMNS = ("dm-control render", "dm-control + video", "mjx render", "mjx + video (device)")
-
-
-def _raw(env) -> np.ndarray:
-    bg, env.background = env.background, None
-    try:
-        return env.render(env.image_size)
-    finally:
-        env.background = bg
 
 
 def row(task: str, steps: int, seed: int, spp: int | None) -> tuple[list[np.ndarray], dict]:
@@ -45,7 +39,7 @@ def row(task: str, steps: int, seed: int, spp: int | None) -> tuple[list[np.ndar
     obs = env.reset()
     for _ in range(steps):
         obs, _, _ = env.step(rng.uniform(-1, 1, env.action_dim))
-    dm_masked, dm_raw = obs[..., -3:], _raw(env)
+    dm_masked, dm_raw = obs[..., -3:], raw_render(env)
 
     clip = jnp.asarray(device_clip(bg))
     menv = mjx_env.MJXEnv(task, video_frames=len(bg))
