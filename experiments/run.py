@@ -124,6 +124,8 @@ def _run_flags(a, d) -> None:
                                      f"(default {d.seed_steps:,}, the released code's; 1,000 = 4,000 env steps on "
                                      "cheetah_run, 8,000 on cartpole_swingup; of one world); a seed phase that "
                                      "takes the whole --env-steps budget is refused")
+    a("--catchup-updates", type=int, metavar="K",
+      help="updates done at once when learning starts (default: --seed-steps, the released code's)")
     a("--eval-every", type=int, help=f"environment steps between evaluations (default {d.eval_every:,}; 0: only "
                                      "at the end)")
     a("--eval-episodes", type=int, help=f"deterministic evaluation episodes (default {d.eval_episodes})")

@@ -193,7 +193,7 @@ def test_worker_errors_reach_the_parent_with_their_type(tmp_path):
 def test_cli_seeds(tmp_path, capsys):
     assert run.parse_seeds("3") == 3 and run.parse_seeds("0,2,5") == [0, 2, 5]
     args = ["--task", "synthetic", "--log-dir", str(tmp_path), "--no-progress", "--env-steps", "80",
-            "--seed-steps", "20", "--eval-every", "0", "--eval-episodes", "1", "--no-video", "--run-name", "g",
+            "--seed-steps", "39", "--catchup-updates", "1", "--batch-size", "8", "--eval-every", "0", "--eval-episodes", "1", "--no-video", "--run-name", "g",
             "--episode-agent-steps", "20"]
     assert run.main(args + ["--seed", "4", "--seeds", "2"]) == 0
     assert sorted(p.name for p in (tmp_path / "g").iterdir()) == ["seed4", "seed5"]
