@@ -183,7 +183,7 @@ def create(cfg: LearnerConfig, obs_shape: tuple, action_dim: int, key: jax.Array
         model_opt=model_optimizer(cfg).init(model),
         actor_opt=actor_optimizer(cfg).init(actor),
         alpha_opt=alpha_optimizer(cfg).init(log_alpha),
-        last_actor_metrics={k: jnp.zeros((), jnp.float32) for k in ("actor_loss", "alpha_loss", "entropy")},
+        last_actor_metrics={k: jnp.zeros((), jnp.float32) for k in ACTOR_METRICS},
         cfg=cfg,
         action_dim=action_dim,
         obs_shape=tuple(obs_shape),
