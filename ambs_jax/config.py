@@ -16,6 +16,7 @@ ABLATIONS = ("no_aug", "no_f", "no_c", "fixed_c", "dbc_weights")
 REPRESENTATIONS = ("ambs", "dbc", "none")
 C_MODES = ("learned", "fixed", "dbc")
 CONV_DTYPES = ("float32", "bfloat16")
+UPDATE_SCHEDULES = ("auto", "cond", "host", "mask")  # how the update's every-k schedule compiles (learner.SCHEDULES)
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,12 @@ class LearnerConfig:
     representation_trunk_grad: bool = True
     """the representation and model losses reach the conv trunk (the released code); False: their gradient stops
     at the trunk's output, so only the Dense+LN head learns from them (a diagnosis variant)"""
+
+    flat_optimizers: bool = False
+    """Adam and the soft target updates over one flat vector per optimiser / target instead of per parameter
+    array: the same numbers (every step is elementwise; the clip's global norm stays per array), fewer, larger
+    kernels. Changes the optimiser state's layout, so a checkpoint resumes only under the setting it was written
+    with"""
 
     # --- augmentation --------------------------------------------------------------------------
     augment: bool = True

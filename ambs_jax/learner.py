@@ -21,9 +21,10 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.flatten_util import ravel_pytree
 
 from ambs_jax import augment, losses
-from ambs_jax.config import LearnerConfig
+from ambs_jax.config import UPDATE_SCHEDULES, LearnerConfig
 from ambs_jax.networks import (
     ActorHead,
     ConvTrunk,
@@ -78,6 +79,7 @@ def make_networks(cfg: LearnerConfig, action_dim: int) -> Networks:
 # ----------------------------------------------------------------------------------------------------------
 def _adam(lr, cfg, clip=None, b1=None):
     adam = optax.adam(lr, b1=cfg.adam_beta1 if b1 is None else b1, b2=cfg.adam_beta2)
+    adam = optax.flatten(adam) if cfg.flat_optimizers else adam  # elementwise: the same numbers either way
     return optax.chain(optax.clip_by_global_norm(clip), adam) if clip else adam
 
 
@@ -236,10 +238,15 @@ def _encoder_flow(source: str, grads, updates) -> dict:
             f"{source}_trunk_step": norm(updates["trunk"]), f"{source}_head_step": norm(updates["head"])}
 
 
-def _soft(target, online, tau):
+def _soft(target, online, tau, flat: bool = False):
     """(1 - tau) target + tau online, written t + tau (o - t): exactly t where o == t (a frozen trunk's target
-    stays bit-identical under any compiler; the two-product form is exact there only by luck of rounding)."""
-    return jax.tree_util.tree_map(lambda t, o: t + tau * (o - t), target, online)
+    stays bit-identical under any compiler; the two-product form is exact there only by luck of rounding).
+    `flat`: on one raveled vector (LearnerConfig.flat_optimizers), the same numbers."""
+    if not flat:
+        return jax.tree_util.tree_map(lambda t, o: t + tau * (o - t), target, online)
+    t, unravel = ravel_pytree(target)
+    o, _ = ravel_pytree(online)
+    return unravel(t + tau * (o - t))
 
 
 def make_views(cfg: LearnerConfig, key, batch: Batch) -> Views:
@@ -247,10 +254,8 @@ def make_views(cfg: LearnerConfig, key, batch: Batch) -> Views:
     augmentation."""
     pad = cfg.crop_pad if cfg.augment else 0
     ka = jax.random.split(key, 4)
-    obs_views = jnp.stack([augment.random_shift(ka[0], batch.obs, pad), augment.random_shift(ka[1], batch.obs, pad)])
-    next_views = jnp.stack([augment.random_shift(ka[2], batch.next_obs, pad),
-                            augment.random_shift(ka[3], batch.next_obs, pad)])
-    return Views(obs=obs_views, next_obs=next_views)
+    return Views(obs=augment.random_shifts(ka[:2], batch.obs, pad),
+                 next_obs=augment.random_shifts(ka[2:], batch.next_obs, pad))
 
 
 def critic_step(state: TrainState, views: Views, batch: Batch, key) -> tuple[TrainState, dict]:
@@ -329,13 +334,28 @@ def target_step(state: TrainState, views: Views, batch: Batch, key) -> tuple[Tra
     """Stage 5: soft targets, Q heads tau `critic_tau`, the whole encoder (eta included) tau `encoder_tau`.
     Changes target_encoder, target_critic; reads neither views, batch nor key (StageKeys.target is None)."""
     cfg = state.cfg
-    return state.replace(target_encoder=_soft(state.target_encoder, state.encoder, cfg.encoder_tau),
-                         target_critic=_soft(state.target_critic, state.critic, cfg.critic_tau)), {}
+    flat = cfg.flat_optimizers
+    return state.replace(target_encoder=_soft(state.target_encoder, state.encoder, cfg.encoder_tau, flat),
+                         target_critic=_soft(state.target_critic, state.critic, cfg.critic_tau, flat)), {}
 
 
-# the TrainState fields each scheduled stage changes (the schedule's lax.cond carries only these)
+# the TrainState fields each scheduled stage changes (the schedule's lax.cond / mask carries only these)
 ACTOR_FIELDS = ("actor", "actor_opt", "log_alpha", "alpha_opt", "last_actor_metrics")
 TARGET_FIELDS = ("target_encoder", "target_critic")
+
+
+SCHEDULES = UPDATE_SCHEDULES[1:]  # cond, host, mask
+"""How the every-k actor / target schedule is compiled (results: docs/PERFORMANCE.md): "cond" (a lax.cond on the
+traced schedule step: one program, but on a GPU the host reads the predicate back, so it waits on the device inside
+every update), "host" (the host, which knows the step, picks one of two compiled variants: `due_at`), "mask" (both
+branches always computed, the result selected by jnp.where: one program, no read-back, the actor's cost every
+update). All three give the same parameters."""
+
+
+def due_at(cfg: LearnerConfig, schedule_step: int) -> tuple[bool, bool]:
+    """(actor_step due, target_step due) at `schedule_step`, on the host: the static `due` of a "host" update."""
+    step = int(schedule_step)
+    return step % cfg.actor_update_every == 0, step % cfg.target_update_every == 0
 
 
 def _on_schedule(run: jax.Array, stage, fields, skip_metrics, state, views, batch, key):
@@ -351,30 +371,56 @@ def _on_schedule(run: jax.Array, stage, fields, skip_metrics, state, views, batc
     return state.replace(**parts), metrics
 
 
-def _update(state: TrainState, batch: Batch, schedule_step=None):
+def _masked(run: jax.Array, stage, fields, skip_metrics, state, views, batch, key):
+    """`stage` always computed; `fields` and metrics selected by `run` (jnp.where): no branch, no read-back."""
+    s, m = stage(state, views, batch, key)
+    pick = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(run, a, b), new, old)  # noqa: E731
+    parts = {f: pick(getattr(s, f), getattr(state, f)) for f in fields}
+    return state.replace(**parts), pick(m, skip_metrics)
+
+
+def _scheduled(due, run, stage, fields, skip_metrics, state, views, batch, key):
+    """One scheduled stage: `due` a static bool (the host chose: the stage or nothing), "mask", or None (cond)."""
+    if due is True:
+        return stage(state, views, batch, key)
+    if due is False:
+        return state, skip_metrics
+    schedule = _masked if due == "mask" else _on_schedule
+    return schedule(run, stage, fields, skip_metrics, state, views, batch, key)
+
+
+def _update(state: TrainState, batch: Batch, schedule_step=None, due=None):
     """The update, un-jitted: make_views, critic_step, representation_step, then actor_step every
-    `actor_update_every` and target_step every `target_update_every` values of the schedule step."""
+    `actor_update_every` and target_step every `target_update_every` values of the schedule step.
+
+    `due` (static) says how the schedule is compiled (SCHEDULES): None = "cond" on the traced schedule step;
+    "mask"; or the host's (actor due, target due) pair of bools (`due_at`), when schedule_step is not read."""
     cfg = state.cfg
+    if isinstance(due, str) and due != "mask" and due != "cond":
+        raise ValueError(f"due={due!r}: None, 'cond', 'mask' or a pair of bools (learner.due_at)")
+    due = None if due == "cond" else due
+    actor_due, target_due = due if isinstance(due, tuple) else (due, due)
     sched = state.step if schedule_step is None else jnp.asarray(schedule_step, jnp.int32)
     rng, keys = split_keys(state.rng)
     views = make_views(cfg, keys.views, batch)
     state, c_metrics = critic_step(state, views, batch, keys.critic)
     state, r_metrics = representation_step(state, views, batch, keys.representation)
-    state, a_metrics = _on_schedule(sched % cfg.actor_update_every == 0, actor_step, ACTOR_FIELDS,
-                                    state.last_actor_metrics, state, views, batch, keys.actor)
-    state, _ = _on_schedule(sched % cfg.target_update_every == 0, target_step, TARGET_FIELDS, {}, state, views,
-                            batch, keys.target)
+    state, a_metrics = _scheduled(actor_due, sched % cfg.actor_update_every == 0, actor_step, ACTOR_FIELDS,
+                                  state.last_actor_metrics, state, views, batch, keys.actor)
+    state, _ = _scheduled(target_due, sched % cfg.target_update_every == 0, target_step, TARGET_FIELDS, {}, state,
+                          views, batch, keys.target)
     metrics = {**c_metrics, "alpha": jnp.exp(state.log_alpha), "batch_reward": jnp.mean(batch.reward),
                **r_metrics, **a_metrics}
     return state.replace(step=state.step + 1, rng=rng), metrics
 
 
-update = jax.jit(_update, donate_argnums=0)
-update.__doc__ = """update(state, batch, schedule_step=None) -> (state, metrics). ONE jitted SAC+AMBS step.
+update = jax.jit(_update, donate_argnums=0, static_argnames="due")
+update.__doc__ = """update(state, batch, schedule_step=None, due=None) -> (state, metrics). ONE jitted SAC+AMBS step.
 
 `state` is donated. `schedule_step` (optional int) is the counter the every-2nd actor/target schedule reads
 (default: state.step); the training loop passes the agent step, as the released code does (its 1,000
-catch-up updates at step 1,000 all update actor and targets)."""
+catch-up updates at step 1,000 all update actor and targets). `due` (static): how that schedule is compiled
+(SCHEDULES; `due_at(cfg, step)` gives the host's choice)."""
 
 
 def update_many(state: TrainState, batches: Batch, schedule_steps=None):

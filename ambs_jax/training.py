@@ -35,7 +35,7 @@ import numpy as np
 import ambs_jax
 from ambs_jax import learner, replay
 from ambs_jax.checkpoint import Checkpointer
-from ambs_jax.config import RunConfig, config_diff, resolve_mjx_physics, run_config_from_dict, to_dict
+from ambs_jax.config import UPDATE_SCHEDULES, RunConfig, config_diff, resolve_mjx_physics, run_config_from_dict, to_dict
 from ambs_jax.envs import make_env
 from ambs_jax.envs.pool import Group, InProcessPool, ProcessPool, Worlds
 from ambs_jax.logging import CSVLog, TensorBoard, save_video
@@ -58,10 +58,11 @@ class ResumeError(ValueError):
 # jitted pieces of the loop. Everything on the device carries a leading SEED axis (one seed: length 1); each
 # function covers all seeds in one call, and seed k computes what a 1-seed run computes.
 # ----------------------------------------------------------------------------------------------------------
-def _train_step(state, buffer, acc, schedule_step, batch_size: int):
-    """One update of ONE seed on a fresh batch sampled from its device replay; metrics added to its sums."""
+def _train_step(state, buffer, acc, schedule_step, batch_size: int, due=None):
+    """One update of ONE seed on a fresh batch sampled from its device replay; metrics added to its sums.
+    `due`: how the schedule is compiled (learner._update)."""
     batch = replay.sample(buffer, jax.random.fold_in(state.rng, SAMPLE_SALT), batch_size)
-    state, m = learner._update(state, batch, schedule_step)
+    state, m = learner._update(state, batch, schedule_step, due)
     return state, _accumulate(acc, m)
 
 
@@ -70,7 +71,7 @@ def _accumulate(acc, m):
     return {k: acc[k] + m[k] for k in m} | {"n_updates": acc["n_updates"] + 1}
 
 
-def _train_step_seeds(states, buffers, accs, schedule_step, batch_size: int):
+def _train_step_seeds(states, buffers, accs, schedule_step, batch_size: int, due=None):
     """All seeds' updates in one program, the update UNROLLED over the seeds (n copies of the one-seed graph):
     each seed runs exactly the kernels of a one-seed run. The replay sampling is vmapped (a batched gather)."""
     n = accs["n_updates"].shape[0]
@@ -78,40 +79,65 @@ def _train_step_seeds(states, buffers, accs, schedule_step, batch_size: int):
         buffers, states)
     outs = []
     for k in range(n):
-        state, m = learner._update(seed_slice(states, k), seed_slice(batches, k), schedule_step)
+        state, m = learner._update(seed_slice(states, k), seed_slice(batches, k), schedule_step, due)
         outs.append((state, _accumulate(seed_slice(accs, k), m)))
     return stack([o[0] for o in outs]), stack([o[1] for o in outs])
 
 
-def _train_step_seeds_vmap(states, buffers, accs, schedule_step, batch_size: int):
+def _train_step_seeds_vmap(states, buffers, accs, schedule_step, batch_size: int, due=None):
     """The same, vmapped over the seeds: one batched graph; convolutions with per-seed weights become grouped
     convolutions, measured 2.1x slower per seed than one seed's update on an H100 (results/README.md)."""
-    return jax.vmap(lambda s, b, a: _train_step(s, b, a, schedule_step, batch_size))(states, buffers, accs)
+    return jax.vmap(lambda s, b, a: _train_step(s, b, a, schedule_step, batch_size, due))(states, buffers, accs)
 
 
 # One update per call, not a lax.scan over K: on the CPU backend XLA runs a scanned update ~15x slower than
 # separate calls (loop-carried copies of the whole state); the K catch-up updates are K calls.
-train_step = jax.jit(_train_step_seeds, donate_argnums=(0, 2), static_argnames="batch_size")
-train_step.__doc__ = "train_step(states, buffers, accs, schedule_step, batch_size) -> (states, accs): all seeds."
-train_step_vmap = jax.jit(_train_step_seeds_vmap, donate_argnums=(0, 2), static_argnames="batch_size")
+train_step = jax.jit(_train_step_seeds, donate_argnums=(0, 2), static_argnames=("batch_size", "due"))
+train_step.__doc__ = ("train_step(states, buffers, accs, schedule_step, batch_size, due=None) -> (states, accs): all "
+                      "seeds; `due` (static) as learner.update's.")
+train_step_vmap = jax.jit(_train_step_seeds_vmap, donate_argnums=(0, 2), static_argnames=("batch_size", "due"))
 SEED_UPDATES = ("unroll", "vmap")
 
 
-def make_step_fn(placement, seed_update: str):
-    """The jitted all-seeds update for this placement. Seeds sharded over several devices: `shard_map` over
-    the seed axis, so each device runs the update of its own seeds only (no communication)."""
+def resolve_update_schedule(schedule: str) -> str:
+    """learner.SCHEDULES entry for `schedule`; "auto": "host" on a GPU (a lax.cond there makes the host wait on
+    the device inside every update: docs/PERFORMANCE.md), else "cond" (one program, where a branch is cheap)."""
+    if schedule not in UPDATE_SCHEDULES:
+        raise ValueError(f"update_schedule={schedule!r}: choose one of {UPDATE_SCHEDULES} (--update-schedule)")
+    if schedule != "auto":
+        return schedule
+    return "host" if jax.default_backend() in ("gpu", "cuda", "rocm") else "cond"
+
+
+def _jitted_step(placement, seed_update: str):
+    """The jitted all-seeds update for this placement, (states, buffers, accs, schedule_step, batch_size, due).
+    Seeds sharded over several devices: `shard_map` over the seed axis, so each device runs the update of its own
+    seeds only (no communication)."""
     if len(placement.devices) == 1:
         return train_step if seed_update == "unroll" else train_step_vmap
     from jax.sharding import PartitionSpec as P
 
     body = _train_step_seeds if seed_update == "unroll" else _train_step_seeds_vmap
 
-    def sharded(states, buffers, accs, schedule_step, batch_size):
-        return jax.shard_map(partial(body, batch_size=batch_size), mesh=placement.mesh,
+    def sharded(states, buffers, accs, schedule_step, batch_size, due=None):
+        return jax.shard_map(partial(body, batch_size=batch_size, due=due), mesh=placement.mesh,
                              in_specs=(P("seed"), P("seed"), P("seed"), P()), out_specs=P("seed"))(
             states, buffers, accs, schedule_step)
 
-    return jax.jit(sharded, donate_argnums=(0, 2), static_argnames="batch_size")
+    return jax.jit(sharded, donate_argnums=(0, 2), static_argnames=("batch_size", "due"))
+
+
+def make_step_fn(placement, seed_update: str, schedule: str = "auto"):
+    """step(states, buffers, accs, schedule_step: int, batch_size) -> (states, accs): one update of every seed, the
+    every-k actor / target schedule at the agent step `schedule_step` compiled as `schedule` (UPDATE_SCHEDULES;
+    "host": the host picks the variant, learner.due_at)."""
+    jitted, schedule = _jitted_step(placement, seed_update), resolve_update_schedule(schedule)
+
+    def step(states, buffers, accs, schedule_step: int, batch_size: int):
+        due = learner.due_at(states.cfg, schedule_step) if schedule == "host" else schedule
+        return jitted(states, buffers, accs, jnp.int32(schedule_step), batch_size=batch_size, due=due)
+
+    return step
 
 
 def _explore(states, obs, keys, step):
@@ -641,7 +667,7 @@ def _catch_up(step_fn, state, buffer, acc, schedule_step: int, done: int, total:
     (at most CATCHUP_POLL updates) to show the progress and look for a stop. Returns (state, acc, updates done):
     fewer than `total` when a stop came and the catch-up may stop there (`stoppable`: it began an episode, so
     a resume can redo the reset); one that began mid-episode runs to its end first (the stop is at the episode's)."""
-    poll, sched = 1, jnp.int32(schedule_step)
+    poll, sched = 1, int(schedule_step)
     while done < total:
         t0, k = time.time(), min(poll, total - done)
         for _ in range(k):
@@ -673,7 +699,8 @@ def wait_ready(tree, poll_s: float = 1e-3):
 
 
 def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = False, stop_after: int | None = None,
-          seeds=None, env_workers: bool | None = None, shard_seeds: bool | None = None, seed_update: str = "unroll"):
+          seeds=None, env_workers: bool | None = None, shard_seeds: bool | None = None, seed_update: str = "unroll",
+          update_schedule: str = "auto"):
     """Train one agent per seed in one process; returns the run directory (one seed) or the list of them.
 
     `seeds`: e.g. [0, 1, 2, 3, 4] (default [cfg.seed]): the TrainStates and replay buffers are stacked on a
@@ -682,7 +709,9 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     videos, exactly as a one-seed run writes them. With several local devices the seed axis is sharded over
     them (`shard_seeds`, default: when the seeds split evenly). `seed_update`: "unroll" (default: every seed
     runs a one-seed run's kernels) or "vmap" (one batched graph; slower on GPU and CPU, see
-    `train_step_vmap`). A seed whose metrics turn non-finite gets its
+    `train_step_vmap`). `update_schedule`: how the every-2nd actor / target schedule is compiled (UPDATE_SCHEDULES;
+    "auto": host-chosen variants on a GPU, a lax.cond elsewhere; every choice gives the same numbers). A seed whose
+    metrics turn non-finite gets its
     divergence.json and is dropped from logging and checkpoints; the others go on (DivergenceError once none is
     left). `resume`: a run directory, a multi-seed group directory, or a list of run directories (cfg must
     match them, except env_steps, which may be raised; the replay keeps its capacity). `stop_after`:
@@ -692,6 +721,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
         cfg = cfg.replace(mjx_physics=resolve_mjx_physics(cfg.mjx_physics))
     if seed_update not in SEED_UPDATES:
         raise ValueError(f"seed_update={seed_update!r}: choose one of {SEED_UPDATES}")
+    resolve_update_schedule(update_schedule)  # refused before anything is written
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     replay_capacity = None
     if resume is not None:
@@ -709,7 +739,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
     placement = Placement(n, shard_seeds)  # refuses an uneven split before anything is written
     if resume is None:
         dirs = make_run_dirs(cfgs)
-    step_fn = make_step_fn(placement, seed_update)
+    step_fn = make_step_fn(placement, seed_update, update_schedule)
     explore_fn, explore_worlds_fn, act_eval_fn = make_act_fns(placement)
     ckpts = [Checkpointer(d / "checkpoints") for d in dirs]
     latest = [ck.latest_step() for ck in ckpts]
@@ -903,7 +933,7 @@ def train(cfg: RunConfig, resume=None, progress: bool = True, quiet: bool = Fals
                             return stop_now(catchup=(done_up, action, before_reset))
                     else:
                         for _ in range(per_step):
-                            state, acc = step_fn(state, buffer, acc, jnp.int32(step), batch_size=cfg.batch_size)
+                            state, acc = step_fn(state, buffer, acc, step, batch_size=cfg.batch_size)
                     bar.set_phase("learning")
                 if not alive.all():  # a diverged seed's NaN actions would upset its simulator
                     action = masked(alive.reshape((n,) + (1,) * (action.ndim - 1)), action, 0.0).astype(np.float32)

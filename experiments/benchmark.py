@@ -80,6 +80,16 @@ def build_parser() -> argparse.ArgumentParser:
       help="compute dtype of the conv trunk (LearnerConfig.conv_dtype; experiments.run --conv-dtype). float32 "
            "(default) is the released code's. bfloat16 runs the conv trunk (online and target) in bfloat16 "
            "with float32 params; the Dense+LN head, MLPs, losses and optimisers stay float32")
+    a("--schedules", default="host", help="comma-separated of cond, host, mask: how the update's every-2nd actor / "
+                                          "target schedule is compiled (learner.SCHEDULES): 'cond' = a lax.cond on "
+                                          "the traced step (one program; on a GPU the host waits for the predicate "
+                                          "inside every update), 'host' = the host picks one of two compiled "
+                                          "variants (learner.due_at; the training loop's default on a GPU), 'mask' = "
+                                          "both branches computed, selected by jnp.where. Default host; the K = 1 "
+                                          "update is timed for each, the rest with the first")
+    a("--flat-optimizers", action="store_true",
+      help="LearnerConfig.flat_optimizers: Adam and the soft targets over one flat vector per optimiser (fewer, "
+           "larger kernels; the same maths to float32 rounding)")
     a("--batch-sizes", default=None, help=f"comma-separated batch sizes (default {FULL['batch_sizes']}; "
                                           f"--quick: {QUICK['batch_sizes']})")
     a("--fused", default="1", help="comma-separated K: updates fused per jitted call by lax.scan over K distinct "
@@ -145,6 +155,9 @@ def resolve(ns: argparse.Namespace) -> argparse.Namespace:
     ns.seeds = _ints(ns.seeds) if ns.seeds else []
     ns.render_load = _ints(ns.render_load) if ns.render_load else []
     ns.seed_strategies = [x for x in ns.seed_strategies.split(",") if x]
+    ns.schedules = [x for x in ns.schedules.split(",") if x]
+    if not ns.schedules or not set(ns.schedules) <= set(learner.SCHEDULES):
+        raise SystemExit(f"--schedules: of {', '.join(learner.SCHEDULES)}; got {ns.schedules}")
     if not set(ns.seed_strategies) <= {"vmap", "map", "unroll"}:
         raise SystemExit(f"--seed-strategies: of vmap, map, unroll; got {ns.seed_strategies}")
     for name in ("iters", "windows", "replay_iters", "replay_batch"):
@@ -266,27 +279,52 @@ def _median_window(run_window, windows: int) -> tuple[float, list[float]]:
 # ----------------------------------------------------------------------------------------------------------
 # the update
 # ----------------------------------------------------------------------------------------------------------
-def bench_update(state, batch_size: int, k: int, ns, key, flops_k1: float | None):
-    """Compile and time K fused updates per call at `batch_size`. Returns (record, state, flops of one update)."""
+def schedule_cycle(cfg, schedule: str) -> list:
+    """The `due` argument of learner._update for consecutive updates under `schedule`: one program for cond and
+    mask, for host the host's choices over one period of the schedule (learner.due_at), as the training loop
+    makes them."""
+    if schedule != "host":
+        return [None if schedule == "cond" else "mask"]
+    return [learner.due_at(cfg, i) for i in range(math.lcm(cfg.actor_update_every, cfg.target_update_every))]
+
+
+def _compile_cycle(fn, cycle: list, *args):
+    """fn(due) -> jitted function; compile it for each distinct `due` of `cycle`: (programs in cycle order, the
+    first program's trace, compile seconds of all)."""
+    t0 = time.perf_counter()
+    traced, compiled = None, {}
+    for due in cycle:
+        if due not in compiled:
+            tr = fn(due).trace(*args)
+            traced = traced or tr
+            compiled[due] = tr.lower().compile()
+    return [compiled[d] for d in cycle], traced, time.perf_counter() - t0
+
+
+def _jit_update(due):
+    return jax.jit(partial(learner._update, due=due), donate_argnums=0)
+
+
+def bench_update(state, batch_size: int, k: int, ns, key, flops_k1: float | None, schedule: str = "cond"):
+    """Compile and time K fused updates per call at `batch_size` (K = 1: under `schedule`, learner.SCHEDULES).
+    Returns (record, state, flops of one update)."""
     if k == 1:
         batch = synthetic(key, (batch_size,))
-        fn, extra = jax.jit(learner._update, donate_argnums=0), ()
+        cycle, extra = schedule_cycle(state.cfg, schedule), ()
+        fn = _jit_update
     else:
         batch = synthetic(key, (k, batch_size))  # K distinct batches, stacked on a leading axis
-        fn, extra = learner._update_many, (None,)  # jitted, state donated; schedule_steps = step + arange(K)
+        cycle, extra, schedule = [None], (None,), "cond"  # jitted, state donated; schedule_steps = step + arange(K)
+        fn = lambda due: learner._update_many  # noqa: E731
     jax.block_until_ready(batch)
 
-    t0 = time.perf_counter()
-    traced = fn.trace(state, batch, *extra)  # one trace: lowered below, and its jaxpr counted
-    lowered = traced.lower()
-    t1 = time.perf_counter()
-    compiled = lowered.compile()
-    t2 = time.perf_counter()
+    programs, traced, compile_s = _compile_cycle(fn, cycle, state, batch, *extra)  # the trace's jaxpr counted
+    compiled = programs[0]
     program_flops = xla_flops(compiled)
     flops = program_flops if k == 1 else flops_k1  # XLA does not reliably multiply a while loop's body by K
     mflops = _jaxpr_model_flops(traced.jaxpr.jaxpr) / k  # the jaxpr's scan does count its body K times
 
-    calls, carry = _donating_calls(compiled, state, batch, *extra)
+    calls, carry = _donating_calls(programs, state, batch, *extra)
     metrics = calls(max(1, ns.warmup))  # at least one call: the first run allocates
     n_calls = max(1, math.ceil(ns.iters / k))
     med, times = _median_window(lambda: calls(n_calls), ns.windows)
@@ -295,8 +333,9 @@ def bench_update(state, batch_size: int, k: int, ns, key, flops_k1: float | None
     rec = {
         "batch_size": batch_size,
         "fused_k": k,
-        "compile_s": t2 - t0,
-        "lower_s": t1 - t0,
+        "schedule": schedule,
+        "programs": len(set(map(str, cycle))),
+        "compile_s": compile_s,
         "ms_per_update": 1e3 * sec_per_update,
         "updates_per_s": 1.0 / sec_per_update,
         "ms_per_call": 1e3 * med / n_calls,
@@ -316,15 +355,18 @@ def bench_update(state, batch_size: int, k: int, ns, key, flops_k1: float | None
 
 def _donating_calls(compiled, state, *args):
     """calls(n): n back-to-back calls of compiled(state, *args) -> (state, metrics), the donated state threaded
-    through (kept in `carry["state"]`), blocking at the end; returns the last metrics."""
-    carry = {"state": state}
+    through (kept in `carry["state"]`), blocking at the end; returns the last metrics. `compiled` may be a list
+    of programs, called in turn (a host-chosen schedule: learner.due_at)."""
+    programs = compiled if isinstance(compiled, list) else [compiled]
+    carry = {"state": state, "i": 0}
 
     def calls(n):
-        s, m = carry["state"], None
+        s, m, i = carry["state"], None, carry["i"]
         for _ in range(n):
-            s, m = compiled(s, *args)
+            s, m = programs[i % len(programs)](s, *args)
+            i += 1
         jax.block_until_ready((s, m))
-        carry["state"] = s
+        carry["state"], carry["i"] = s, i
         return m
 
     return calls, carry
@@ -366,34 +408,37 @@ def bench_breakdown(state, batch_size: int, ns, key) -> list[dict]:
     return out
 
 
-def _unrolled(states, batches):
+def _unrolled(states, batches, due=None):
     """The n seeds' updates as n separate sub-graphs of one program (no grouped convolutions)."""
     n = batches.reward.shape[0]
     sl = lambda t, k: jax.tree_util.tree_map(lambda x: x[k], t)  # noqa: E731
-    outs = [learner._update(sl(states, k), sl(batches, k)) for k in range(n)]
+    outs = [learner._update(sl(states, k), sl(batches, k), due=due) for k in range(n)]
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *outs)
 
 
-def bench_seeds(cfg, n: int, batch_size: int, ns, key, strategy: str = "vmap") -> dict:
+def _seeds_fn(strategy: str, due):
+    """One jitted update of n seeds (leading axis) by `strategy`, its schedule compiled as `due`."""
+    one = partial(learner._update, due=due)
+    fns = {"vmap": jax.vmap(one), "unroll": partial(_unrolled, due=due),
+           "map": lambda s, b: jax.lax.map(lambda sb: one(*sb), (s, b))}
+    return jax.jit(fns[strategy], donate_argnums=0)
+
+
+def bench_seeds(cfg, n: int, batch_size: int, ns, key, strategy: str = "vmap", schedule: str = "cond") -> dict:
     """ONE jitted call updating n independent agents: `vmap` over a leading seed axis of state and batch
     (convolutions with per-seed weights become grouped convolutions), or `unroll` (n copies in one program)."""
     states = [learner.create(cfg, OBS_SHAPE, ACTION_DIM, jax.random.fold_in(key, i)) for i in range(n)]
     state = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
     del states
     batch = synthetic(jax.random.fold_in(key, 10_000 + n), (n, batch_size))
-    fns = {"vmap": jax.vmap(learner._update), "unroll": _unrolled,
-           "map": lambda s, b: jax.lax.map(lambda sb: learner._update(*sb), (s, b))}
-    fn = jax.jit(fns[strategy], donate_argnums=0)
-    t0 = time.perf_counter()
-    traced = fn.trace(state, batch)
+    programs, traced, compile_s = _compile_cycle(partial(_seeds_fn, strategy), schedule_cycle(cfg, schedule),
+                                                 state, batch)
     mflops = _jaxpr_model_flops(traced.jaxpr.jaxpr)  # all n seeds' updates (lax.map's scan counted n times)
-    compiled = traced.lower().compile()
-    compile_s = time.perf_counter() - t0
-    calls, _ = _donating_calls(compiled, state, batch)
+    calls, _ = _donating_calls(programs, state, batch)
     metrics = calls(max(1, ns.warmup))
     med, times = _median_window(lambda: calls(ns.iters), ns.windows)
     per_call = med / ns.iters
-    return {"n_seeds": n, "strategy": strategy, "batch_size": batch_size, "compile_s": compile_s, "ms_per_call": 1e3 * per_call,
+    return {"n_seeds": n, "strategy": strategy, "schedule": schedule, "batch_size": batch_size, "compile_s": compile_s, "ms_per_call": 1e3 * per_call,
             "seed_updates_per_s": n / per_call, "ms_per_seed_update": 1e3 * per_call / n,
             "model_flops_per_call": mflops, "model_tflops_per_s": mflops / per_call / 1e12,
             "metrics_finite": _finite(metrics)}
@@ -563,7 +608,7 @@ def _fmt(v, spec):
 
 
 def table(result: dict) -> str:
-    hdr = f"{'batch':>6} {'K':>3} {'compile_s':>10} {'ms/update':>10} {'updates/s':>10} {'GFLOP/upd':>10} " \
+    hdr = f"{'batch':>6} {'K':>3} {'schedule':>8} {'compile_s':>10} {'ms/update':>10} {'updates/s':>10} {'GFLOP/upd':>10} " \
           f"{'TFLOP/s':>8} {'XLA_GFLOP':>10} {'peak_GiB':>9}"
     lines = [f"{result['device_kind']} ({result['platform']}), jax {result['versions']['jax']}, "
              f"{result['config']['agent']} {result['config']['loss_form']}, {result['config']['precision']}"
@@ -572,7 +617,7 @@ def table(result: dict) -> str:
         gf = r["flops_per_update"] / 1e9 if r["flops_per_update"] else None
         mf, mt = r.get("model_flops_per_update"), r.get("model_tflops_per_s")  # absent in older records
         pk = r["peak_bytes_in_use"] / 2**30 if r["peak_bytes_in_use"] is not None else None
-        lines.append(f"{r['batch_size']:>6} {r['fused_k']:>3} {r['compile_s']:>10.2f} {r['ms_per_update']:>10.3f} "
+        lines.append(f"{r['batch_size']:>6} {r['fused_k']:>3} {r.get('schedule', 'cond'):>8} {r['compile_s']:>10.2f} {r['ms_per_update']:>10.3f} "
                      f"{r['updates_per_s']:>10.1f} {_fmt(mf / 1e9 if mf else None, '>10.2f')} {_fmt(mt, '>8.2f')} "
                      f"{_fmt(gf, '>10.2f')} {_fmt(pk, '>9.2f')}")
     lines.append("GFLOP/upd, TFLOP/s: convolutions + matmuls counted from the jaxpr; XLA_GFLOP: XLA's cost_analysis "
@@ -607,18 +652,19 @@ def plot(result: dict, path: str) -> None:
 
     recs = result["records"]
     bss = sorted({r["batch_size"] for r in recs})
-    ks = sorted({r["fused_k"] for r in recs})
+    ks = sorted({(r["fused_k"], r.get("schedule", "cond")) for r in recs})  # one bar group per (K, schedule)
     width = min(0.8, 0.3 * len(ks)) / len(ks)
     fig, ax = plt.subplots(figsize=(max(6.5, 1.2 * len(bss) * len(ks) + 3.0), 5.0))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for j, k in enumerate(ks):
+    for j, (k, sch) in enumerate(ks):
         xs, ys = [], []
         for i, bs in enumerate(bss):
-            r = next((r for r in recs if r["batch_size"] == bs and r["fused_k"] == k), None)
+            r = next((r for r in recs if r["batch_size"] == bs and (r["fused_k"], r.get("schedule", "cond"))
+                      == (k, sch)), None)
             if r is not None:
                 xs.append(i + (j - (len(ks) - 1) / 2) * width)
                 ys.append(r["ms_per_update"])
-        bars = ax.bar(xs, ys, width * 0.95, label=f"K={k}" + (" (plain jit)" if k == 1 else " fused (lax.scan)"),
+        bars = ax.bar(xs, ys, width * 0.95, label=f"K={k}" + (f" (plain jit, schedule {sch})" if k == 1 else " fused (lax.scan)"),
                       color=colors[j % len(colors)])
         for b, y in zip(bars, ys):
             ax.annotate(f"{y:.3g} ms", (b.get_x() + b.get_width() / 2, y), ha="center", va="bottom", fontsize=8,
@@ -687,6 +733,9 @@ def _result(ns, args, dev, cfg, records, seed_records, stages, render_records, r
             "action_dim": ACTION_DIM,
             "batch_sizes": ns.batch_sizes,
             "fused": ns.fused,
+            "schedules": ns.schedules,
+            "flat_optimizers": ns.flat_optimizers,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "iters": ns.iters,
             "windows": ns.windows,
             "warmup": ns.warmup,
@@ -724,7 +773,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     ns = resolve(parsed)
     dev = jax.devices()[0]
-    kw = dict(loss_form=ns.loss_form, conv_dtype=ns.precision, **(TINY_NET if ns.tiny_net else {}))
+    kw = dict(loss_form=ns.loss_form, conv_dtype=ns.precision, flat_optimizers=ns.flat_optimizers,
+              **(TINY_NET if ns.tiny_net else {}))
     cfg = (_config.agent_config(ns.agent, **kw) if hasattr(_config, "agent_config")
            else LearnerConfig(**kw).validate())
     k_state = jax.random.key(ns.seed)
@@ -746,12 +796,13 @@ def main(argv: list[str] | None = None) -> int:
     for bs in ns.batch_sizes:
         state = learner.create(cfg, OBS_SHAPE, ACTION_DIM, k_state)
         flops1 = None
-        for k in ns.fused:
-            rec, state, f = bench_update(state, bs, k, ns, jax.random.fold_in(k_data, 1000 * bs + k), flops1)
+        for k, schedule in [(1, sch) for sch in ns.schedules] + [(k, "cond") for k in ns.fused if k > 1]:
+            rec, state, f = bench_update(state, bs, k, ns, jax.random.fold_in(k_data, 1000 * bs + k), flops1,
+                                         schedule)
             flops1 = f if k == 1 else flops1
             records.append(rec)
-            print(f"[benchmark] B={bs} K={k}: {rec['ms_per_update']:.3f} ms/update (compile {rec['compile_s']:.1f} s)",
-                  flush=True)
+            print(f"[benchmark] B={bs} K={k} schedule {schedule}: {rec['ms_per_update']:.3f} ms/update (compile "
+                  f"{rec['compile_s']:.1f} s)", flush=True)
             save(False)
         del state
 
@@ -768,7 +819,8 @@ def main(argv: list[str] | None = None) -> int:
 
     for strategy in ns.seed_strategies if ns.seeds else []:
         for n in ns.seeds:
-            rec = bench_seeds(cfg, n, ns.batch_sizes[0], ns, jax.random.fold_in(k_state, 77), strategy)
+            rec = bench_seeds(cfg, n, ns.batch_sizes[0], ns, jax.random.fold_in(k_state, 77), strategy,
+                              ns.schedules[0])
             seed_records.append(rec)
             print(f"[benchmark] {n} seeds ({strategy}), B={rec['batch_size']}: {rec['ms_per_call']:.3f} ms per call "
                   f"= {rec['seed_updates_per_s']:.0f} seed-updates/s", flush=True)

@@ -248,15 +248,20 @@ def build_parser() -> argparse.ArgumentParser:
     a("--no-python-tracer", action="store_true",
       help="profile without jax's Python tracer (ProfileOptions.python_tracer_level = 0): less host overhead "
            "between calls, no Python frames in the trace")
+    a("--schedule", default="cond", choices=list(learner.SCHEDULES),
+      help="how the every-2nd actor / target schedule is compiled (learner.SCHEDULES; experiments.benchmark "
+           "--schedules): cond (default, one lax.cond), host (the host picks the variant: learner.due_at), mask")
     a("--seed", type=int, default=0)
     a("--tiny-net", action="store_true", help=argparse.SUPPRESS)  # tests only: small widths
     return p
 
 
-def _updates(state, batch, n: int):
-    m = None
-    for _ in range(n):
-        state, m = learner.update(state, batch)
+def _updates(state, batch, n: int, schedule: str = "cond"):
+    """n updates, blocked at the end; under "host" each update's variant is the host's choice for its step."""
+    m, step = None, int(state.step)
+    for i in range(n):
+        due = learner.due_at(state.cfg, step + i) if schedule == "host" else (None if schedule == "cond" else schedule)
+        state, m = learner.update(state, batch, due=due)
     jax.block_until_ready((state, m))
     return state
 
@@ -270,22 +275,22 @@ def _profiler_kwargs(python_tracer: bool) -> dict:
 
 
 def profile_updates(cfg, batch_size: int, n: int, warmup: int, trace_dir: str, seed: int,
-                    python_tracer: bool = True) -> dict:
+                    python_tracer: bool = True, schedule: str = "cond") -> dict:
     """Compile, warm up, time n updates, then n more under jax.profiler.trace. Returns the timings."""
     key = jax.random.key(seed)
     state = learner.create(cfg, OBS_SHAPE, ACTION_DIM, key)
     batch = synthetic(jax.random.key(seed + 1, impl="rbg"), (batch_size,))
     jax.block_until_ready(batch)
     t0 = time.perf_counter()
-    state = _updates(state, batch, 1)
+    state = _updates(state, batch, 2, schedule)  # both host variants compile here
     compile_s = time.perf_counter() - t0
-    state = _updates(state, batch, warmup)
+    state = _updates(state, batch, warmup, schedule)
     t0 = time.perf_counter()
-    state = _updates(state, batch, n)
+    state = _updates(state, batch, n, schedule)
     plain_s = time.perf_counter() - t0
     with jax.profiler.trace(trace_dir, **_profiler_kwargs(python_tracer)):
         t0 = time.perf_counter()
-        state = _updates(state, batch, n)
+        state = _updates(state, batch, n, schedule)
         traced_s = time.perf_counter() - t0
     del state
     return {"compile_s": compile_s, "wall_s_unprofiled": plain_s, "wall_s_profiled": traced_s}
@@ -310,7 +315,8 @@ def table(r: dict) -> str:
     """A short markdown summary of a result."""
     s = r["summary"]
     wall = s["wall_ms_per_update"]
-    lines = [f"profile: {r['agent']} update, B={r['batch_size']}, {r['updates']} updates on {r['card']} "
+    lines = [f"profile: {r['agent']} update ({r.get('schedule', 'cond')} schedule), B={r['batch_size']}, "
+             f"{r['updates']} updates on {r['card']} "
              f"(jax {r['jax']}, events: {s['device_events']})", "",
              "| wall ms/upd (profiled) | wall ms/upd (plain) | kernels/upd | busy ms/upd | busy frac | "
              "gaps/upd | gap ms/upd |", "|---|---|---|---|---|---|---|",
@@ -338,7 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     out = ns.out or os.path.join("results", f"profile_{dev.device_kind.strip().lower().replace(' ', '_')}.json")
     trace_dir = ns.trace_dir or tempfile.mkdtemp(prefix="ambs_profile_")
     cfg = agent_config(ns.agent, **(TINY_NET if ns.tiny_net else {}))
-    timing = profile_updates(cfg, ns.batch_size, ns.updates, ns.warmup, trace_dir, ns.seed, not ns.no_python_tracer)
+    timing = profile_updates(cfg, ns.batch_size, ns.updates, ns.warmup, trace_dir, ns.seed, not ns.no_python_tracer,
+                             ns.schedule)
     trace_file = find_trace_file(trace_dir)
     summary = analyze_trace(load_trace(trace_file), ns.updates, timing["wall_s_profiled"], ns.top)
     result = {
@@ -346,7 +353,8 @@ def main(argv: list[str] | None = None) -> int:
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "command": "python -m experiments.profile_update" + "".join(" " + shlex.quote(a) for a in args),
         "git_commit": _git_commit(), "jax": jax.__version__, "agent": ns.agent, "tiny_net": ns.tiny_net,
-        "batch_size": ns.batch_size, "updates": ns.updates, "warmup": ns.warmup,
+        "batch_size": ns.batch_size, "updates": ns.updates, "warmup": ns.warmup, "schedule": ns.schedule,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "python_tracer": not ns.no_python_tracer,
         "obs_shape": list(OBS_SHAPE), "action_dim": ACTION_DIM,
         "compile_s": timing["compile_s"],

@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _task_flags(a, d) -> None:
-    from ambs_jax.config import ENV_BACKENDS, MJX_PHYSICS_CHOICES
+    from ambs_jax.config import ENV_BACKENDS, MJX_PHYSICS_CHOICES, UPDATE_SCHEDULES
 
     a("--task", help=f"dm-control task as domain_task, e.g. cheetah_run (default {d.task}); 'synthetic' is a "
                      "tiny pixel task without rendering, for smoke tests")
@@ -48,6 +48,11 @@ def _task_flags(a, d) -> None:
     a("--seed-update", choices=["unroll", "vmap"],
       help="how several seeds' updates share one call: unroll (default; each seed runs one-seed kernels) or "
            "vmap (one batched graph with grouped convolutions: slower, see results/README.md)")
+    a("--update-schedule", choices=list(UPDATE_SCHEDULES),
+      help="how the update's every-2nd actor / target step is compiled: auto (default: host on a GPU, cond "
+           "elsewhere), host (two compiled variants, the host picks by the agent step: no device-to-host wait "
+           "inside an update), cond (one lax.cond), mask (both branches computed, one selected); the same numbers "
+           "each way (docs/PERFORMANCE.md has the timings)")
     a("--env-backend", choices=ENV_BACKENDS,
       help="dmc (default: dm-control physics + OpenGL, the paper's pictures) or mjx (MJX / Warp physics + Warp ray "
            "tracing, every world on the device, frames straight into the device replay; clean or --background video; "
@@ -192,7 +197,7 @@ LR_FIELDS = ("critic_lr", "encoder_lr", "model_lr", "actor_lr")  # what --lr set
 PRESET_FLAGS = {"agent", "ablation"}
 OPTIM_FLAGS = {"preset", "lr"}
 SESSION_FLAGS = {"resume", "progress", "stop_after", "seeds", "env_workers", "shard_seeds", "seed_update",
-                 "compile_cache"}
+                 "update_schedule", "compile_cache"}
 
 
 def parse_seeds(text: str) -> int | list[int]:
@@ -254,7 +259,8 @@ def main(argv=None) -> int:
         tri = {"auto": None, "on": True, "off": False}
         training.train(cfg, resume=resume, progress=ns.get("progress", True), stop_after=ns.get("stop_after"),
                        seeds=seeds, env_workers=tri[ns.get("env_workers", "auto")],
-                       shard_seeds=tri[ns.get("shard_seeds", "auto")], seed_update=ns.get("seed_update", "unroll"))
+                       shard_seeds=tri[ns.get("shard_seeds", "auto")], seed_update=ns.get("seed_update", "unroll"),
+                       update_schedule=ns.get("update_schedule", "auto"))
     except KeyboardInterrupt:  # a second SIGINT/SIGTERM: stopped at once, the last checkpoint kept (said already)
         return 130
     except (UnknownTaskError, GLBackendError, training.ResumeError, training.DivergenceError, ValueError,

@@ -138,14 +138,14 @@ def test_find_trace_file_and_load(tmp_path):
 def test_tiny_cpu_run_end_to_end(tmp_path, capsys):
     out, trace_dir = tmp_path / "profile.json", tmp_path / "trace"
     rc = pu.main(["--tiny-net", "--batch-size", "4", "--updates", "2", "--warmup", "0", "--out", str(out),
-                  "--trace-dir", str(trace_dir)])
+                  "--trace-dir", str(trace_dir), "--schedule", "host"])
     assert rc == 0
     r = json.loads(out.read_text())
     for key in ("card", "date", "command", "git_commit", "jax", "batch_size", "wall_ms_per_update",
                 "kernels_per_update", "busy_ms_per_update", "busy_fraction", "device_events", "summary"):
         assert key in r, key
     assert r["card"] == jax.devices()[0].device_kind and r["jax"] == jax.__version__
-    assert r["batch_size"] == 4 and r["updates"] == 2 and "--tiny-net" in r["command"]
+    assert r["batch_size"] == 4 and r["updates"] == 2 and "--tiny-net" in r["command"] and r["schedule"] == "host"
     assert r["git_commit"] is None or isinstance(r["git_commit"], str)
     assert r["device_events"] == "cpu-host-ops"  # the tests run on the CPU backend (conftest)
     assert r["kernels_per_update"] > 10 and r["wall_ms_per_update"] > 0

@@ -98,8 +98,12 @@ class MJXPool:
         self.n, self.e, self.k = len(cfgs), int(cfg.eval_episodes), int(frame_stack)
         self.w = int(cfg.worlds_per_seed)
         self.render_config = rc = render or render_config(cfg.task, samples_per_pixel=cfg.mjx_spp)
+        # every input of the jitted reset / step is committed to this one device: jit compiles a program again
+        # when an argument's placement changes from uncommitted (a fresh jnp array) to committed (a jitted
+        # function's output, e.g. the learner's actions), which made the step compile three times in a run
+        self.device = jax.local_devices()[0]
         # natural video: the training and evaluation clips (disjoint, as the dm-control backend's) on the device
-        self.clips = video_clips(cfg, rc.size) if cfg.background == "video" else (None, None)
+        self.clips = tuple(map(self._put, video_clips(cfg, rc.size))) if cfg.background == "video" else (None, None)
         lengths = [0 if c is None else int(c.shape[0]) for c in self.clips]
         physics = resolve_mjx_physics(cfg.mjx_physics)
         build = lambda n, t: programs(cfg.task, cfg.action_repeat, n, self.k, rc, physics, t)  # noqa: E731
@@ -110,11 +114,15 @@ class MJXPool:
         self.keys = [[jax.random.key(c.seed), jax.random.key(c.seed + EVAL_SEED_OFFSET)] for c in cfgs]
         self._train = self._eval = None  # (EnvState batch, frame stacks) / EnvState batch
         self._t = 0  # agent steps since the training worlds' reset
-        self._all_live = jnp.ones((self.n * self.w,), bool)  # the training worlds always step
+        self._all_live = self._put(jnp.ones((self.n * self.w,), bool))  # the training worlds always step
         # per seed and kind of world: episodes in which Warp dropped something, and the OR of what (timing.json;
         # the first such episode of a kind is the one that warns)
         self.overflow_episodes = {w: np.zeros(self.n, np.int64) for w in ("training", "evaluation")}
         self.overflow_bits = {w: np.zeros(self.n, np.int64) for w in ("training", "evaluation")}
+
+    def _put(self, x):
+        """`x` (None, or arrays of any placement) committed to the pool's device."""
+        return None if x is None else jax.device_put(x, self.device)
 
     def _check_overflow(self, states, which: str) -> None:
         """At an episode's end (the host reads the device then anyway): warn, once per kind of world, if MuJoCo
@@ -153,7 +161,7 @@ class MJXPool:
         for ks in self.keys:
             ks[which], sub = jax.random.split(ks[which])
             out.append(jax.random.split(sub, per_seed))
-        return jnp.concatenate(out)
+        return self._put(jnp.concatenate(out))
 
     # -- the pool interface (training.train) ----------------------------------------------------------------
     def spaces(self):
@@ -171,12 +179,12 @@ class MJXPool:
         if self.clips[which] is None:
             return None
         if states is not None:
-            return states.bg_frame
+            return self._put(states.bg_frame)
         out = np.full((self.n, per_seed), -1, np.int32)
         for k, r in enumerate(self._restored_frames):
             if r[which] is not None:
                 out[k] = np.resize(np.asarray(r[which], np.int32), per_seed)
-        return jnp.asarray(out.ravel())
+        return self._put(out.ravel())
 
     def reset(self):
         prev = self._bg_frames(0, None if self._train is None else self._train[0], self.w)
@@ -186,7 +194,7 @@ class MJXPool:
 
     def _step(self, actions):
         states, stacks = self._train
-        actions = jnp.asarray(actions, jnp.float32).reshape((self.n * self.w, -1))
+        actions = self._put(jnp.asarray(actions, jnp.float32).reshape((self.n * self.w, -1)))
         states, stacks, reward, done = self._train_fns[1](states, stacks, actions, self._all_live, self.clips[0])
         self._train = (states, stacks)
         self._t += 1
@@ -222,7 +230,7 @@ class MJXPool:
     def eval_step(self, obs, actions, active):
         """Step the active evaluation worlds; returns (obs (N, E, ...), rewards (N, E), dones (N, E))."""
         m = self.n * self.e
-        flat = lambda x: jnp.asarray(x).reshape((m,) + jnp.shape(x)[2:])  # noqa: E731
+        flat = lambda x: self._put(jnp.asarray(x).reshape((m,) + jnp.shape(x)[2:]))  # noqa: E731
         states, stacks, reward, done = self._eval_fns[1](self._eval, flat(obs), flat(actions).astype(jnp.float32),
                                                          flat(active), self.clips[1])
         self._eval = states

@@ -1,0 +1,83 @@
+"""The update's every-2nd actor / target schedule compiled three ways (learner.SCHEDULES): a lax.cond on the traced
+step, two host-chosen variants (learner.due_at), and masked arithmetic. They are the same maths: 20 updates give
+bit-equal parameters and metrics on the CPU, and a training run under the host schedule equals one under the cond.
+"""
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from ambs_jax import learner, training
+from ambs_jax.config import RunConfig
+from ambs_jax.logging import read_csv
+from tests.conftest import restore_latest, state_template, synthetic_batch, tiny_config
+
+
+def _run_updates(cfg, due_of, n=20, schedule_step=None):
+    """n jitted updates from one fresh state; due_of(i) is the `due` of update i. Returns (state, metrics list)."""
+    state = learner.create(cfg, (84, 84, 9), 6, jax.random.PRNGKey(0))
+    metrics = []
+    for i in range(n):
+        step = i if schedule_step is None else schedule_step
+        state, m = learner.update(state, synthetic_batch(8, seed=i), step, due=due_of(i))
+        metrics.append(m)
+    return state, metrics
+
+
+def _assert_bit_equal(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_due_at_follows_the_every_k_schedule():
+    cfg = tiny_config(actor_update_every=2, target_update_every=3)
+    assert [learner.due_at(cfg, s) for s in range(4)] == [(True, True), (False, False), (True, False),
+                                                          (False, True)]
+    assert all(type(x) is bool for x in learner.due_at(cfg, 7))  # static arguments: plain, hashable bools
+
+
+def test_the_three_schedules_give_bit_equal_updates():
+    """20 updates (actor and targets on every 2nd): cond, host-chosen variants and mask agree to the bit."""
+    cfg = tiny_config()
+    ref_state, ref_metrics = _run_updates(cfg, lambda i: None)
+    host_state, host_metrics = _run_updates(cfg, lambda i: learner.due_at(cfg, i))
+    mask_state, mask_metrics = _run_updates(cfg, lambda i: "mask")
+    assert int(ref_state.step) == 20
+    for state, metrics in ((host_state, host_metrics), (mask_state, mask_metrics)):
+        _assert_bit_equal(ref_state, state)
+        _assert_bit_equal(ref_metrics, metrics)
+    # the skipped updates really skipped the actor: its metrics repeat the previous update's
+    assert float(ref_metrics[1]["actor_loss"]) == float(ref_metrics[0]["actor_loss"])
+    assert float(ref_metrics[2]["actor_loss"]) != float(ref_metrics[1]["actor_loss"])
+
+
+def test_bad_schedule_names_the_flag():
+    with pytest.raises(ValueError, match="--update-schedule"):
+        training.resolve_update_schedule("branchless")
+    assert training.resolve_update_schedule("auto") == ("host" if jax.default_backend() == "gpu" else "cond")
+    with pytest.raises(ValueError, match="due="):
+        learner._update(learner.create(tiny_config(), (84, 84, 9), 6, jax.random.PRNGKey(0)), synthetic_batch(2),
+                        due="sometimes")
+
+
+def test_a_training_run_under_the_host_schedule_equals_the_cond_one(tmp_path):
+    """The loop picks the variant by the agent step (catch-up updates included, all at one step): its logs and
+    final parameters equal the cond schedule's."""
+    base = dict(task="synthetic", seed=0, env_steps=120, seed_steps=20, catchup_updates=5, batch_size=8,
+                eval_every=0, eval_episodes=1, checkpoint_every=0, log_dir=str(tmp_path), episode_agent_steps=20,
+                capacity=60, video=False, learner=tiny_config())
+    dirs = {}
+    for schedule in ("cond", "host"):
+        cfg = RunConfig(run_name=schedule, **base)
+        dirs[schedule] = training.train(cfg, progress=False, quiet=True, update_schedule=schedule)
+    drop = {"fps", "env_ms", "learner_ms", "wall_time"}  # host timings: differ between any two runs
+    logs = {k: read_csv(d / "train.csv") for k, d in dirs.items()}
+    assert set(logs["cond"]) == set(logs["host"]) and len(logs["cond"]["episode"]) == 3
+    for col in set(logs["cond"]) - drop:
+        np.testing.assert_array_equal(logs["cond"][col], logs["host"][col], err_msg=col)
+    finals = {k: restore_latest(d, state_template(tiny_config()))[1] for k, d in dirs.items()}
+    assert int(finals["host"].step) == sum(logs["host"]["n_updates"]) > 5  # the catch-up's 5, then one a step
+    _assert_bit_equal(finals["cond"], finals["host"])
