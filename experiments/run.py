@@ -119,6 +119,9 @@ def _optimiser_flags(a, d) -> None:
     a("--no-representation-trunk-grad", dest="representation_trunk_grad", action="store_false",
       help="stop the representation and model losses' gradient at the conv trunk's output (they train the "
            "Dense+LN head only; the critic alone trains the trunk)")
+    a("--flat-optimizers", dest="flat_optimizers", action="store_true",
+      help="Adam and the soft targets over one flat vector per optimiser: ~5%% faster on an H100, the same maths "
+           "to float32 rounding (not bit-equal); a checkpoint resumes only under the setting it was written with")
 
 
 def _run_flags(a, d) -> None:
@@ -192,7 +195,8 @@ def set_compile_cache(choice: str | None) -> str | None:
 
 
 LEARNER_FLAGS = {"loss_form", "freeze_conv", "conv_dtype", "alpha_lr", "init_temperature", "alpha_beta1",
-                 "critic_tau", "encoder_tau", "representation_weight", "model_weight", "representation_trunk_grad"}
+                 "critic_tau", "encoder_tau", "representation_weight", "model_weight", "representation_trunk_grad",
+                 "flat_optimizers"}
 LR_FIELDS = ("critic_lr", "encoder_lr", "model_lr", "actor_lr")  # what --lr sets
 PRESET_FLAGS = {"agent", "ablation"}
 OPTIM_FLAGS = {"preset", "lr"}

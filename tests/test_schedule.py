@@ -1,6 +1,7 @@
 """The update's every-2nd actor / target schedule compiled three ways (learner.SCHEDULES): a lax.cond on the traced
 step, two host-chosen variants (learner.due_at), and masked arithmetic. They are the same maths: 20 updates give
 bit-equal parameters and metrics on the CPU, and a training run under the host schedule equals one under the cond.
+Also the flat optimisers (LearnerConfig.flat_optimizers): the same maths to float32 rounding.
 """
 from __future__ import annotations
 
@@ -81,3 +82,24 @@ def test_a_training_run_under_the_host_schedule_equals_the_cond_one(tmp_path):
     finals = {k: restore_latest(d, state_template(tiny_config()))[1] for k, d in dirs.items()}
     assert int(finals["host"].step) == sum(logs["host"]["n_updates"]) > 5  # the catch-up's 5, then one a step
     _assert_bit_equal(finals["cond"], finals["host"])
+
+
+def test_flat_optimizers_are_the_per_array_ones_to_float32_rounding():
+    """Adam and the soft targets on one raveled vector: after 2 updates (one with actor and targets) every
+    parameter, target and metric equals the per-array optimisers' to float32 rounding (XLA rounds a fused vector's
+    division / square root differently, so not bit-equal). Adam divides by sqrt(v): where a gradient is ~eps a
+    rounding difference moves that element by up to one step (lr), so: all within 2 lr, and all but 0.01 %
+    within 1e-6; the optimiser state holds flat vectors."""
+    lr = tiny_config().critic_lr
+    ref, ref_m = _run_updates(tiny_config(), lambda i: None, n=2)
+    flat, flat_m = _run_updates(tiny_config(flat_optimizers=True), lambda i: None, n=2)
+    names = ("encoder", "critic", "actor", "model", "log_alpha", "target_encoder", "target_critic")
+    diffs = np.concatenate([np.abs(np.asarray(x) - np.asarray(y)).ravel() for name in names for x, y in
+                            zip(jax.tree_util.tree_leaves(getattr(ref, name)),
+                                jax.tree_util.tree_leaves(getattr(flat, name)))])
+    assert diffs.size > 1e6 and diffs.max() <= 2 * lr and np.mean(diffs > 1e-6) < 1e-4
+    for a, b in zip(ref_m, flat_m):
+        for k in a:
+            np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=1e-3, atol=1e-6, err_msg=k)
+    # per array: moments per parameter array; flat: one vector for the whole encoder + Q heads
+    assert len(jax.tree_util.tree_leaves(flat.critic_opt)) < len(jax.tree_util.tree_leaves(ref.critic_opt)) / 5
