@@ -131,8 +131,8 @@ def plot(record: dict, path) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> int:
-    from ambs_jax.config import MJX_PHYSICS_CHOICES, resolve_mjx_physics
+def build_parser() -> argparse.ArgumentParser:
+    from ambs_jax.config import MJX_PHYSICS_CHOICES
 
     p = argparse.ArgumentParser(prog="python -m experiments.bench_env", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -162,43 +162,31 @@ def main(argv=None) -> int:
     p.add_argument("--png", default=None, help="bar plot of the results (PNG)")
     p.add_argument("--replot", metavar="JSON", default=None,
                    help="measure nothing: draw --png from a JSON this tool wrote earlier")
-    args = p.parse_args(argv)
-    if args.replot:
-        if not args.png:
-            p.error("--replot needs --png")
-        plot(json.loads(Path(args.replot).read_text()), args.png)
-        print(f"wrote {args.png}")
-        return 0
+    return p
+
+
+def _new_record(args, argv) -> dict:
+    """The JSON record's header (device, date, command, versions, the variant measured), no measurements yet."""
     import jax
 
-    from ambs_jax.envs import ensure_gl_backend
-    from ambs_jax.envs.mjx_render import warp_error
-
-    ensure_gl_backend()
-    if missing := warp_error():
-        print(f"error: {missing}", file=sys.stderr)
-        return 2
-    worlds = [int(x) for x in args.worlds.split(",") if x.strip()]
-    args.physics = resolve_mjx_physics(args.physics)  # the JSON records the simulator that ran
     dev = jax.devices()[0]
     record = {"device_kind": dev.device_kind, "platform": dev.platform, "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
               "command": "python -m experiments.bench_env " + " ".join(argv if argv is not None else sys.argv[1:]),
-              "versions": {"jax": jax.__version__}, "xla_flags": os.environ.get("XLA_FLAGS", ""), "mjx": [], "dmc": []}
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+              "versions": {"jax": jax.__version__}, "xla_flags": os.environ.get("XLA_FLAGS", ""), "mjx": [], "dmc": [],
+              "skipped": []}
     record["variant"] = ("physics only (no render)" if args.physics_only else
                          ", ".join([f"{args.spp}x{args.spp} rays per pixel"] * (args.spp is not None)
                                    + ["no shadows"] * args.no_shadows) or "task presets")
     if args.physics != "jax":
         record["variant"] += f", {args.physics} physics"
+    return record
+
+
+def _measure(args, record: dict, tasks: list, worlds: list, save) -> None:
+    """The mjx measurements (task x worlds, in --worlds-first order, within --budget-s), then the dm-control ones;
+    `save()` after each."""
     pairs = [(t, n) for n in worlds for t in tasks] if args.worlds_first else [(t, n) for t in tasks for n in worlds]
     start = time.perf_counter()
-    record["skipped"] = []
-
-    def save():
-        if args.out:
-            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.out).write_text(json.dumps(record, indent=2))
-
     over = {"samples_per_pixel": args.spp, "shadows": False if args.no_shadows else None}  # None: the preset's
     for i, (task, n) in enumerate(pairs):
         if args.budget_s is not None and time.perf_counter() - start > args.budget_s:
@@ -213,15 +201,45 @@ def main(argv=None) -> int:
               + (f"; OVERFLOW in {r['overflow_worlds']} worlds ({', '.join(r['overflow'])}): not valid"
                  * bool(r["overflow_worlds"])), flush=True)
         save()
-    if args.dmc:
-        for task in tasks:
-            if args.budget_s is not None and time.perf_counter() - start > args.budget_s + 60:
-                break
-            r = time_dmc(task, args.dmc)
-            record["dmc"].append(r)
-            print(f"[env] {task:>18s} dm-control, 1 env: {r['agent_steps_per_s']:,.0f} agent steps/s", flush=True)
-            save()
+    for task in tasks if args.dmc else []:
+        if args.budget_s is not None and time.perf_counter() - start > args.budget_s + 60:
+            break
+        r = time_dmc(task, args.dmc)
+        record["dmc"].append(r)
+        print(f"[env] {task:>18s} dm-control, 1 env: {r['agent_steps_per_s']:,.0f} agent steps/s", flush=True)
+        save()
     record["wall_s"] = time.perf_counter() - start
+
+
+def main(argv=None) -> int:
+    from ambs_jax.config import resolve_mjx_physics
+
+    p = build_parser()
+    args = p.parse_args(argv)
+    if args.replot:
+        if not args.png:
+            p.error("--replot needs --png")
+        plot(json.loads(Path(args.replot).read_text()), args.png)
+        print(f"wrote {args.png}")
+        return 0
+    from ambs_jax.envs import ensure_gl_backend
+    from ambs_jax.envs.mjx_render import warp_error
+
+    ensure_gl_backend()
+    if missing := warp_error():
+        print(f"error: {missing}", file=sys.stderr)
+        return 2
+    worlds = [int(x) for x in args.worlds.split(",") if x.strip()]
+    args.physics = resolve_mjx_physics(args.physics)  # the JSON records the simulator that ran
+    record = _new_record(args, argv)
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+
+    def save():
+        if args.out:
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.out).write_text(json.dumps(record, indent=2))
+
+    _measure(args, record, tasks, worlds, save)
     save()
     if args.out:
         print(f"wrote {args.out}")
