@@ -194,9 +194,8 @@ def set_compile_cache(choice: str | None) -> str | None:
     return path
 
 
-LEARNER_FLAGS = {"loss_form", "freeze_conv", "conv_dtype", "alpha_lr", "init_temperature", "alpha_beta1",
-                 "critic_tau", "encoder_tau", "representation_weight", "model_weight", "representation_trunk_grad",
-                 "flat_optimizers"}
+# Flags that are not one config field each; every other flag's dest IS a field of RunConfig or LearnerConfig
+# (config_targets routes it by the dataclasses' own fields, so the parser has no hand-written twin of them)
 LR_FIELDS = ("critic_lr", "encoder_lr", "model_lr", "actor_lr")  # what --lr sets
 PRESET_FLAGS = {"agent", "ablation"}
 OPTIM_FLAGS = {"preset", "lr"}
@@ -217,6 +216,14 @@ def parse_seeds(text: str) -> int | list[int]:
     return parts[0]
 
 
+def config_targets() -> tuple[frozenset, frozenset]:
+    """(RunConfig's field names, LearnerConfig's): where config_from_args sends a flag's value."""
+    from ambs_jax.config import LearnerConfig, RunConfig
+
+    run = frozenset(f.name for f in dataclasses.fields(RunConfig)) - {"learner"}
+    return run, frozenset(f.name for f in dataclasses.fields(LearnerConfig))
+
+
 def config_from_args(ns: dict, base=None):
     """The RunConfig of parsed flags `ns` on top of `base` (default RunConfig()): the agent preset first, then
     the optimiser preset (--preset), then --lr, then every other flag."""
@@ -226,8 +233,9 @@ def config_from_args(ns: dict, base=None):
     run_kw, learner_kw = preset_fields(ns["preset"]) if "preset" in ns else ({}, {})
     if "lr" in ns:
         learner_kw.update({f: ns["lr"] for f in LR_FIELDS})
-    run_kw.update({k: v for k, v in ns.items() if k not in LEARNER_FLAGS | SESSION_FLAGS | PRESET_FLAGS | OPTIM_FLAGS})
-    learner_kw.update({k: v for k, v in ns.items() if k in LEARNER_FLAGS})
+    run_fields, learner_fields = config_targets()
+    run_kw.update({k: v for k, v in ns.items() if k in run_fields})
+    learner_kw.update({k: v for k, v in ns.items() if k in learner_fields - PRESET_FLAGS})  # --agent: the preset
     if PRESET_FLAGS & set(ns):
         agent = ns.get("agent", base.learner.agent)
         abl = tuple(ns.get("ablation", base.learner.ablations))

@@ -1,0 +1,32 @@
+"""experiments.run's flags route by the configs' own fields: every flag is a RunConfig or LearnerConfig field (no
+hand-written list of them), or one of the named flags that are not one field (session, presets, --lr)."""
+from __future__ import annotations
+
+from ambs_jax.config import LearnerConfig, RunConfig
+from experiments import run
+
+
+def _dests() -> set:
+    return {a.dest for a in run.build_parser()._actions if a.dest != "help"}
+
+
+def test_every_flag_is_a_config_field_or_a_named_non_field_flag():
+    run_fields, learner_fields = run.config_targets()
+    assert not run_fields & learner_fields  # a flag's home is never ambiguous
+    named = run.SESSION_FLAGS | run.PRESET_FLAGS | run.OPTIM_FLAGS
+    assert named & (run_fields | learner_fields) == {"agent"}  # the agent preset names LearnerConfig.agent
+    assert _dests() - run_fields - learner_fields - named == set()
+
+
+def test_each_field_flag_lands_in_its_config():
+    ns = {"env_steps": 4000, "batch_size": 16, "critic_tau": 0.02, "flat_optimizers": True,
+          "representation_trunk_grad": False, "update_schedule": "host", "lr": 1e-3}
+    cfg = run.config_from_args(ns)
+    assert isinstance(cfg, RunConfig) and isinstance(cfg.learner, LearnerConfig)
+    assert (cfg.env_steps, cfg.batch_size) == (4000, 16)
+    lc = cfg.learner
+    assert (lc.critic_tau, lc.flat_optimizers, lc.representation_trunk_grad) == (0.02, True, False)
+    assert lc.critic_lr == lc.encoder_lr == lc.model_lr == lc.actor_lr == 1e-3
+    assert cfg == run.config_from_args({k: v for k, v in ns.items() if k != "update_schedule"})  # a session flag
+    drq = run.config_from_args({"agent": "drq", "critic_tau": 0.02})
+    assert drq.learner.agent == "drq" and drq.learner.representation == "none" and drq.learner.critic_tau == 0.02
