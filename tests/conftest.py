@@ -60,6 +60,78 @@ def tiny_cfg():
     return tiny_config()
 
 
+# The integration tests, marked `slow` here (pyproject.toml registers the marker): `python -m pytest -m "not slow"`
+# is the quick subset for everyday work; a plain `python -m pytest` (what CI runs) still runs every test. A whole
+# file by its name, or one test function (all its parametrizations) as "file::function". Slow here means one of:
+# a training run end to end (its jitted update alone compiles for ~15 s on a CPU), a subprocess, a real signal,
+# several devices, MuJoCo Warp (renders or physics), or MJX physics (~10-30 s to compile a task's reset or step).
+SLOW_FILES = {
+    "test_loop_replay.py",  # training runs, the replay checked against every env transition
+    "test_multiseed.py",  # multi-seed training runs, env worker processes, a signal to the process group
+    "test_sharding.py",  # two simulated devices in a subprocess: a sharded and a one-device two-seed run
+}
+SLOW_TESTS = {
+    "test_agents.py": ["test_every_agent_and_ablation_updates",  # one update program per agent / ablation
+                       "test_frozen_conv_unchanged_after_updates", "test_transfer_loads_the_trunk_of_another_run"],
+    "test_benchmark.py": ["test_benchmark_quick"],
+    "test_mjx_env.py": ["test_random_action_rollout_matches_dm_control", "test_time_limit_stops_at_1000_env_steps",
+                        "test_cartpole_reset_distribution", "test_cheetah_reset_settles_like_dm_control",
+                        "test_batched_worlds_are_independent_and_auto_reset_replaces_only_finished_ones",
+                        "test_walker_reset_draws_dm_controls_joints_and_steps_its_control_timestep",
+                        "test_reacher_target_is_world_state_and_touching_it_pays",
+                        "test_finger_reset_is_collision_free_and_spinning_pays",
+                        "test_ball_in_cup_reset_is_penetration_free_and_the_cup_pays"],
+    "test_mjx_render.py": ["test_frame_matches_dm_control", "test_batched_worlds_render_independently",
+                           "test_mjx_training_run_writes_everything"],
+    "test_mjx_video.py": ["test_counter_starts_at_random_advances_wraps_and_is_not_rewound",
+                          "test_counter_over_a_whole_episode_is_not_rewound",
+                          "test_rendered_frame_composited_as_dm_control",
+                          "test_pool_runs_video_and_keeps_counters_through_resets_and_resume"],
+    "test_mjx_warp_physics.py": ["test_warp_physics_rollout_matches_dm_control",
+                                 "test_warp_physics_is_chosen_and_refused_clearly"],
+    "test_profile_update.py": ["test_tiny_cpu_run_end_to_end"],
+    "test_reliability.py": ["test_sigkill_mid_run_then_resume_loses_nothing",
+                            "test_sigterm_checkpoints_exits_cleanly_and_resumes",
+                            "test_signal_on_an_episodes_last_step_keeps_that_episode",
+                            "test_divergence_stops_with_report_and_keeps_last_good_checkpoint",
+                            "test_resume_refuses_a_run_of_another_version",
+                            "test_full_disk_refuses_checkpoint_and_keeps_the_last",
+                            "test_resume_refuses_a_damaged_checkpoint_before_writing",
+                            "test_resume_refuses_a_budget_below_the_steps_done",
+                            "test_signal_during_the_catch_up_is_honoured_and_resume_finishes_it"],
+    "test_schedule.py": ["test_the_three_schedules_give_bit_equal_updates",
+                         "test_a_training_run_under_the_host_schedule_equals_the_cond_one"],
+    "test_stages.py": ["test_update_is_the_composition_of_the_stages"],
+    "test_stops.py": ["test_signals_mid_episode_twice_resume_as_if_never_stopped",
+                      "test_stop_after_mid_episode_lands_on_the_episode_end",
+                      "test_signals_inside_the_catch_up_stop_between_updates_and_resume_exactly",
+                      "test_second_signal_stops_at_once_keeping_the_last_checkpoint"],
+    "test_training.py": ["test_run_writes_everything", "test_parameters_changed_and_checkpoint_restores",
+                         "test_resume_continues_at_the_right_step", "test_resume_is_exact",
+                         "test_several_worlds_per_seed", "test_resume_refuses_other_config",
+                         "test_compile_cache_flag", "test_plot_makes_png", "test_evaluate_cli_scores_a_checkpoint"],
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark the SLOW_FILES / SLOW_TESTS tests `slow`, and run them first (a stable sort: each file's tests keep
+    their order): the two xdist workers then start the long tests early and end on short ones, instead of one
+    worker finishing a 2-minute test while the other idles. A name in SLOW_TESTS that its file no longer has is
+    a warning (the list is by name)."""
+    modules = {}
+    for item in items:
+        file = item.path.name
+        modules.setdefault(file, item.module)
+        if file in SLOW_FILES or getattr(item, "originalname", item.name) in SLOW_TESTS.get(file, ()):
+            item.add_marker(pytest.mark.slow)
+    for file, module in modules.items():
+        stale = [name for name in SLOW_TESTS.get(file, ()) if not hasattr(module, name)]
+        if stale:
+            config.issue_config_time_warning(pytest.PytestConfigWarning(
+                f"tests/conftest.py SLOW_TESTS names tests that {file} does not have: {', '.join(stale)}"), 2)
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 def pytest_sessionfinish(session):
     """Free JAX's compiled programs and collect garbage before pytest-xdist tells the controller this worker is
     done. Else pytest's own end-of-session collections (its unraisable-exception check) run after that message, and

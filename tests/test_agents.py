@@ -126,8 +126,9 @@ def test_frozen_conv_unchanged_after_updates():
 
 
 def test_transfer_loads_the_trunk_of_another_run(tmp_path):
+    # capacity 60: the replay shape of the other files' tiny runs, so the source's update may be one compiled already
     src_cfg = RunConfig(task="synthetic", env_steps=120, seed_steps=40, batch_size=8, eval_every=0, eval_episodes=1,
-                        log_dir=str(tmp_path), run_name="src", episode_agent_steps=20, video=False,
+                        log_dir=str(tmp_path), run_name="src", episode_agent_steps=20, capacity=60, video=False,
                         learner=agent_config("ambs", **TINY))
     src = training.train(src_cfg, progress=False, quiet=True)
     dst_cfg = src_cfg.replace(run_name="dst", init_encoder=str(src),

@@ -20,15 +20,29 @@ HORIZON = {"cartpole_swingup": 25, "cheetah_run": 50, "walker_walk": 7, "reacher
 N_WORLDS = 256
 
 
+def same_worker(task):
+    """One xdist worker for the tests of `task` (pyproject: --dist loadgroup): its rollout and its other tests
+    share the `envs` fixture's jitted step, which two workers would each compile (~7-17 s a task)."""
+    return pytest.mark.xdist_group(f"mjx_env_{task}")
+
+
+def _committed(f):
+    """`f` called with every argument committed to the first device. jit compiles a program again for another
+    mix of committed (device_put, a jitted function's outputs) and uncommitted (fresh jnp) arrays, and
+    from_dm_control's state mixes both: the rollouts compiled their step twice, other tests a third time."""
+    device = jax.devices()[0]
+    return lambda *args: f(*jax.device_put(args, device))
+
+
 class Jitted:
     """An env and its jitted functions, compiled once for all tests (MJX programs take ~10 s each on CPU)."""
 
     def __init__(self, task):
         self.env = env = mjx_env.MJXEnv(task)
-        self.step = jax.jit(env.step)
-        self.vreset = jax.jit(jax.vmap(env.reset))
-        self.vstep = jax.jit(jax.vmap(env.step))
-        self.vauto = jax.jit(jax.vmap(env.auto_reset))
+        self.step = _committed(jax.jit(env.step))
+        self.vreset = _committed(jax.jit(jax.vmap(env.reset)))
+        self.vstep = _committed(jax.jit(jax.vmap(env.step)))
+        self.vauto = _committed(jax.jit(jax.vmap(env.auto_reset)))
 
 
 @pytest.fixture(scope="module")
@@ -104,11 +118,12 @@ def assert_rollout_matches_dm_control(env, step, horizon: int):
     return state
 
 
-@pytest.mark.parametrize("task", list(HORIZON))
+@pytest.mark.parametrize("task", [pytest.param(t, marks=same_worker(t)) for t in HORIZON])
 def test_random_action_rollout_matches_dm_control(task, envs):
     assert_rollout_matches_dm_control(envs[task].env, envs[task].step, HORIZON[task])
 
 
+@same_worker("cartpole_swingup")
 def test_time_limit_stops_at_1000_env_steps(envs):
     j = envs["cartpole_swingup"]  # action repeat 8: 1000 = 125 * 8
     env, step = j.env, j.step
@@ -125,6 +140,7 @@ def test_time_limit_stops_at_1000_env_steps(envs):
     assert env.episode_agent_steps == 125
 
 
+@same_worker("cartpole_swingup")
 def test_cartpole_reset_distribution(envs):
     states = envs["cartpole_swingup"].vreset(jax.random.split(jax.random.key(1), N_WORLDS))
     q, v = np.asarray(states.data.qpos), np.asarray(states.data.qvel)
@@ -154,6 +170,7 @@ def test_cheetah_reset_settles_like_dm_control(envs):
     assert float(settled.time) == 0.0 and dm.physics.data.time == 0.0
 
 
+@same_worker("cartpole_swingup")
 def test_batched_worlds_are_independent_and_auto_reset_replaces_only_finished_ones(envs):
     j = envs["cartpole_swingup"]
     states = j.vreset(jax.random.split(jax.random.key(3), N_WORLDS))
@@ -175,6 +192,7 @@ def test_batched_worlds_are_independent_and_auto_reset_replaces_only_finished_on
     assert abs(float(fresh.data.qpos[1, 1]) - np.pi) < 0.05  # world 1 starts over, hanging down
 
 
+@same_worker("walker_walk")
 def test_walker_reset_draws_dm_controls_joints_and_steps_its_control_timestep(envs):
     """randomize_limited_and_rotational_joints: limited joints in range, the unlimited hinge (rooty) in
     [-pi, pi], the unlimited slides (rootx, rootz) at qpos0; one env step = 10 simulator steps of 2.5 ms."""
@@ -197,6 +215,7 @@ def test_walker_reset_draws_dm_controls_joints_and_steps_its_control_timestep(en
             np.testing.assert_array_equal(col, mm.qpos0[mm.jnt_qposadr[jnt]], err_msg=name(jnt))
 
 
+@same_worker("reacher_easy")
 def test_reacher_target_is_world_state_and_touching_it_pays(envs):
     """The target dm-control writes into the model is per-world state: its distribution (radius .05-.20), and
     the reward (1 on touching) with the target put on the finger, against dm-control doing the same."""
@@ -221,6 +240,7 @@ def test_reacher_target_is_world_state_and_touching_it_pays(envs):
     assert r_dm == env.action_repeat and float(r) == pytest.approx(r_dm)
 
 
+@same_worker("finger_spin")
 def test_finger_reset_is_collision_free_and_spinning_pays(envs):
     """_set_random_joint_angles redraws until no contact: every reset world has none in MuJoCo's own forward
     pass; the reward is 1 per env step while the hinge turns at <= -15 rad/s, as dm-control's."""
@@ -243,6 +263,7 @@ def test_finger_reset_is_collision_free_and_spinning_pays(envs):
     np.testing.assert_allclose(np.asarray(s1.data.qvel), dm.physics.data.qvel, atol=1e-4)
 
 
+@same_worker("ball_in_cup_catch")
 def test_ball_in_cup_reset_is_penetration_free_and_the_cup_pays(envs):
     """BallInCup.initialize_episode: the ball drawn in x ~ U(-.2, .2), z ~ U(.2, .5) (cup at rest) until nothing
     penetrates; the sparse reward is 1 per env step with the ball in the cup, as dm-control's."""

@@ -81,7 +81,8 @@ def test_light_poses_follow_mujoco():
         mujoco.mj_forward(mm, d)
         from mujoco import mjx
 
-        pos, dirs = light_poses(mm, mjx_env._kinematics(env.model, mjx.put_data(mm, d)))
+        # jitted: op by op, the kinematics were some 500 small compilations (25 s on a CPU)
+        pos, dirs = jax.jit(lambda data: light_poses(mm, mjx_env._kinematics(env.model, data)))(mjx.put_data(mm, d))
         assert pos.shape == (mm.nlight, 3) and pos.dtype == jnp.float32
         np.testing.assert_allclose(np.asarray(pos), d.light_xpos, atol=1e-5)
         np.testing.assert_allclose(np.asarray(dirs), d.light_xdir, atol=1e-5)

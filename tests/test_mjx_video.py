@@ -1,6 +1,8 @@
 """Natural video (``--background video``, DBC's mask) on the mjx backend (issue 77, point 1): the device-side
 compositing against the dm-control backend's NumPy masking, bit for bit; the per-world frame counter (random
 start, one on per agent step and per reset, wrapping, never rewound); the recoloured model."""
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -64,15 +66,26 @@ def test_composite_colour_background_and_edge_values():
                                   composite_mask(px[0], np.repeat(gray[0][..., None], 3, -1))[None])
 
 
+N = 64  # worlds
+
+
 @pytest.fixture(scope="module")
 def video_env():
-    return mjx_env.MJXEnv("cartpole_swingup", video_frames=5)
+    """The cartpole video env and its jitted, vmapped reset / step / auto_reset, compiled once for both counter
+    tests (they share an xdist worker: `counter_worker`)."""
+    env = mjx_env.MJXEnv("cartpole_swingup", video_frames=5)
+    return SimpleNamespace(env=env, reset=jax.jit(jax.vmap(env.reset)), step=jax.jit(jax.vmap(env.step)),
+                           auto_reset=jax.jit(jax.vmap(env.auto_reset)))
 
 
+counter_worker = pytest.mark.xdist_group("mjx_video_counter")  # pyproject: --dist loadgroup
+
+
+@counter_worker
 def test_counter_starts_at_random_advances_wraps_and_is_not_rewound(video_env):
-    env = video_env
-    keys = jax.random.split(jax.random.key(0), 64)
-    states = jax.jit(jax.vmap(env.reset))(keys)
+    env = video_env.env
+    keys = jax.random.split(jax.random.key(0), N)
+    states = video_env.reset(keys)
     start = np.asarray(states.bg_frame)
     assert start.dtype == np.int32 and start.min() >= 0 and start.max() < 5 and len(set(start.tolist())) == 5
     # the physics' draws are those of a clean reset
@@ -80,41 +93,37 @@ def test_counter_starts_at_random_advances_wraps_and_is_not_rewound(video_env):
     np.testing.assert_array_equal(np.asarray(states.data.qpos), np.asarray(clean.data.qpos))
     assert clean.bg_frame is None
 
-    step = jax.jit(jax.vmap(env.step))
-    actions = jnp.zeros((64, env.action_dim))
+    actions = jnp.zeros((N, env.action_dim))
     s = states
     for n in range(1, 8):  # wraps at 5
-        s, _, _ = step(s, actions)
+        s, _, _ = video_env.step(s, actions)
         np.testing.assert_array_equal(np.asarray(s.bg_frame), (start + n) % 5)
     # auto reset at an episode's end: one more frame (as dm-control's reset), not a fresh draw
-    done = jnp.arange(64) % 2 == 0
-    r = jax.jit(jax.vmap(env.auto_reset))(s, done, jax.random.split(jax.random.key(9), 64))
+    done = jnp.arange(N) % 2 == 0
+    r = video_env.auto_reset(s, done, jax.random.split(jax.random.key(9), N))
     np.testing.assert_array_equal(np.asarray(r.bg_frame), np.where(np.asarray(done), (start + 8) % 5, (start + 7) % 5))
     assert (np.asarray(r.t)[np.asarray(done)] == 0).all()
     # a reset continuing a counter moves it on one frame; -1 draws a random start
-    prev = jnp.asarray(np.where(np.arange(64) < 32, 4, -1), jnp.int32)
-    c = jax.jit(jax.vmap(env.reset))(keys, prev)
-    np.testing.assert_array_equal(np.asarray(c.bg_frame)[:32], 0)
-    np.testing.assert_array_equal(np.asarray(c.bg_frame)[32:], start[32:])
+    prev = jnp.asarray(np.where(np.arange(N) < N // 2, 4, -1), jnp.int32)
+    c = video_env.reset(keys, prev)
+    np.testing.assert_array_equal(np.asarray(c.bg_frame)[:N // 2], 0)
+    np.testing.assert_array_equal(np.asarray(c.bg_frame)[N // 2:], start[N // 2:])
 
 
+@counter_worker
 def test_counter_over_a_whole_episode_is_not_rewound(video_env):
     """1,000 env steps / action repeat 8 = 125 agent steps, then the time limit's auto reset: the counter has
-    moved 125 + 1 frames (mod 5) and goes on."""
-    env = video_env
-    s0 = env.reset(jax.random.key(1))
-
-    @jax.jit
-    def episode(s):
-        def body(s, _):
-            s, _, done = env.step(s, jnp.zeros((env.action_dim,)))
-            return s, done
-        s, dones = jax.lax.scan(body, s, None, length=env.episode_agent_steps)
-        return env.auto_reset(s, dones[-1], jax.random.key(2)), dones[-1]
-
-    s1, done = episode(s0)
-    assert bool(done) and int(s1.t) == 0
-    assert int(s1.bg_frame) == (int(s0.bg_frame) + env.episode_agent_steps + 1) % 5
+    moved 125 + 1 frames (mod 5) and goes on. In every world, with the programs of the test above (a jitted
+    scan over one world's episode compiled the physics step once more, ~20 s)."""
+    env = video_env.env
+    s0 = video_env.reset(jax.random.split(jax.random.key(1), N))
+    s, actions = s0, jnp.zeros((N, env.action_dim))
+    for _ in range(env.episode_agent_steps):
+        s, _, done = video_env.step(s, actions)
+    s1 = video_env.auto_reset(s, done, jax.random.split(jax.random.key(2), N))
+    assert np.asarray(done).all() and (np.asarray(s1.t) == 0).all()
+    np.testing.assert_array_equal(np.asarray(s1.bg_frame),
+                                  (np.asarray(s0.bg_frame) + env.episode_agent_steps + 1) % 5)
 
 
 def test_video_env_loads_the_recoloured_model():
@@ -146,7 +155,8 @@ def test_rendered_frame_composited_as_dm_control():
     rng = np.random.default_rng(5)
     bg = _dmc_background(rng)
     clip = jnp.asarray(device_clip(bg))
-    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 1))
+    # jitted: run op by op, the cheetah reset (200 settling steps) was some 1,600 small compilations (73 s on CPU)
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), 1))
     renderer = MJXRenderer(env, 1, RenderConfig(samples_per_pixel=1))
     pixels, out = jax.jit(lambda s, c: (lambda p: (p, video_observation(p, s, c)))(renderer(s)))(states, clip)
     pixels, out = np.asarray(pixels)[0], np.asarray(out)[0]

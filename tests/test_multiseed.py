@@ -22,9 +22,11 @@ METRICS = ("critic_loss", "actor_loss", "representation_loss", "model_loss", "q1
 
 
 def cfg_for(tmp_path, **kw):
+    # capacity 60: the one-seed runs' replay shape is that of test_training / test_stops / test_reliability, so
+    # their jitted update is compiled once per worker for all of them
     base = dict(task="synthetic", seed=0, env_steps=200, seed_steps=40, catchup_updates=20, batch_size=8,
                 eval_every=80, eval_episodes=2, checkpoint_every=0, log_dir=str(tmp_path), run_name="r",
-                episode_agent_steps=20, video=False, learner=tiny_config())
+                episode_agent_steps=20, capacity=60, video=False, learner=tiny_config())
     base.update(kw)
     return RunConfig(**base)
 
@@ -127,8 +129,8 @@ def test_one_diverging_seed_is_reported_and_the_others_go_on(runs, tmp_path, mon
     """Also the vmapped seed update (--seed-update vmap): its healthy seed matches the unrolled run's."""
     real = training.train_step_vmap
 
-    def poisoned(state, buffer, acc, schedule_step, batch_size):
-        state, acc = real(state, buffer, acc, schedule_step, batch_size=batch_size)
+    def poisoned(state, buffer, acc, schedule_step, batch_size, due=None):
+        state, acc = real(state, buffer, acc, schedule_step, batch_size=batch_size, due=due)
         return state, _poison(acc, state.step)
 
     monkeypatch.setattr(training, "train_step_vmap", poisoned)
@@ -148,8 +150,8 @@ def test_one_diverging_seed_is_reported_and_the_others_go_on(runs, tmp_path, mon
     assert list(tr["env_step"]) == [40, 80, 120]  # logged up to the diverged episode, then dropped
     assert restore(dirs[1], cfg)[1]["agent_step"] == 40  # its last good checkpoint is kept
 
-    def poison_all(state, buffer, acc, schedule_step, batch_size):
-        state, acc = real(state, buffer, acc, schedule_step, batch_size=batch_size)
+    def poison_all(state, buffer, acc, schedule_step, batch_size, due=None):
+        state, acc = real(state, buffer, acc, schedule_step, batch_size=batch_size, due=due)
         return state, dict(acc, q1=acc["q1"] * jnp.nan)
 
     monkeypatch.setattr(training, "train_step_vmap", poison_all)
@@ -192,9 +194,11 @@ def test_worker_errors_reach_the_parent_with_their_type(tmp_path):
 
 def test_cli_seeds(tmp_path, capsys):
     assert run.parse_seeds("3") == 3 and run.parse_seeds("0,2,5") == [0, 2, 5]
-    args = ["--task", "synthetic", "--log-dir", str(tmp_path), "--no-progress", "--env-steps", "80",
-            "--seed-steps", "39", "--catchup-updates", "1", "--batch-size", "8", "--eval-every", "0", "--eval-episodes", "1", "--no-video", "--run-name", "g",
-            "--episode-agent-steps", "20"]
+    # stopped at env step 80, in the seed phase (learning would start at agent step 79 of 80): both seeds' runs
+    # without compiling the two-seed update of the CLI's full-size network (24 s on a CPU)
+    args = ["--task", "synthetic", "--log-dir", str(tmp_path), "--no-progress", "--env-steps", "160",
+            "--seed-steps", "79", "--stop-after", "80", "--batch-size", "8", "--eval-every", "0", "--eval-episodes",
+            "1", "--no-video", "--run-name", "g", "--episode-agent-steps", "20"]
     assert run.main(args + ["--seed", "4", "--seeds", "2"]) == 0
     assert sorted(p.name for p in (tmp_path / "g").iterdir()) == ["seed4", "seed5"]
     assert run.main(args + ["--seeds", "1,1"]) == 2

@@ -247,9 +247,9 @@ def _poison(acc, step):
     return dict(acc, critic_loss=acc["critic_loss"] * jnp.where(step >= POISON_FROM_UPDATE, jnp.nan, 1.0))
 
 
-def poisoned_train_step(state, buffer, acc, schedule_step, batch_size):
+def poisoned_train_step(state, buffer, acc, schedule_step, batch_size, due=None):
     # the real (already compiled) jitted update, then the jitted poison: no Python state, nothing recompiled
-    state, acc = REAL_TRAIN_STEP(state, buffer, acc, schedule_step, batch_size=batch_size)
+    state, acc = REAL_TRAIN_STEP(state, buffer, acc, schedule_step, batch_size=batch_size, due=due)
     return state, _poison(acc, state.step)
 
 
@@ -301,7 +301,9 @@ def test_cli_refuses_non_integer_budget(capsys):
 
 
 def test_resume_refuses_a_run_of_another_version(tmp_path, capsys):
-    cfg = tiny(tmp_path, env_steps=40, seed_steps=19, catchup_updates=1, checkpoint_every=40)  # 1 + 1 updates
+    # 1 + 1 updates at agent step 59 of 60: the replay's capacity is the file's 60, so the update compiled for the
+    # other runs is reused (a 20-agent-step run's capacity of 21 compiled another)
+    cfg = tiny(tmp_path, env_steps=120, seed_steps=59, catchup_updates=1, checkpoint_every=120)
     d = training.train(cfg, progress=False, quiet=True)
     conf = json.loads((d / "config.json").read_text())
     assert conf["ambs_jax_version"] == ambs_jax.__version__
@@ -328,9 +330,10 @@ def test_full_disk_refuses_checkpoint_and_keeps_the_last(tmp_path, monkeypatch, 
         return usage if len(calls) == 1 else usage._replace(free=0)
 
     monkeypatch.setattr(checkpoint_mod.shutil, "disk_usage", disk_usage)
-    # 40 env steps an episode, checkpoints at agent steps 20 and 40; learning from agent step 39 (a seed phase
-    # that takes the whole budget is refused)
-    argv = ["--task", "synthetic", "--env-steps", "80", "--seed-steps", "39", "--batch-size", "8",
+    # 40 env steps an episode, checkpoints at agent steps 20 and 40 (where the full disk ends the run); learning
+    # would start at agent step 79 of 80 (a seed phase that takes the whole budget is refused), so no update of
+    # the CLI's full-size network is compiled
+    argv = ["--task", "synthetic", "--env-steps", "160", "--seed-steps", "79", "--batch-size", "8",
             "--checkpoint-every", "40", "--eval-every", "0", "--eval-episodes", "1", "--episode-agent-steps", "20",
             "--log-dir", str(tmp_path), "--run-name", "r", "--no-progress", "--no-video"]
     assert run.main(argv) == 2
@@ -547,7 +550,7 @@ def test_signal_during_the_catch_up_is_honoured_and_resume_finishes_it(tmp_path,
     lc = LearnerConfig(num_filters=8, hidden_dim=32, model_hidden_dim=32, meta_hidden_dim=16)
     cfg = RunConfig(task="synthetic", env_steps=120, seed_steps=20, catchup_updates=200, batch_size=8,
                     eval_every=0, eval_episodes=1, checkpoint_every=0, log_dir=str(tmp_path), run_name="r",
-                    episode_agent_steps=20, video=False, learner=lc)
+                    episode_agent_steps=20, capacity=60, video=False, learner=lc)  # the file's update program
     d = T.train(cfg, progress=False, quiet=True)
     assert calls["n"] <= 60 + T.CATCHUP_POLL  # stopped well before the 200 catch-up updates
     monkeypatch.setattr(T, "train_step", orig_step)

@@ -17,9 +17,11 @@ pytestmark = pytest.mark.xdist_group("training")
 
 
 def tiny_run(tmp_path, **kw):
+    # capacity 60: every run here (and those of test_stops / test_reliability) has the same replay shape, so the
+    # jitted update compiles once per worker, not once per budget (its capacity defaults to the run's agent steps)
     base = dict(task="synthetic", seed=0, env_steps=240, seed_steps=40, batch_size=8, eval_every=80,
                 eval_episodes=2, checkpoint_every=80, log_dir=str(tmp_path), run_name="run",
-                episode_agent_steps=20, learner=tiny_config())
+                episode_agent_steps=20, capacity=60, learner=tiny_config())
     base.update(kw)
     return RunConfig(**base)
 
@@ -99,7 +101,7 @@ def test_several_worlds_per_seed(tmp_path):
     from ambs_jax import replay
 
     cfg = tiny_run(tmp_path, worlds_per_seed=2, env_steps=160, seed_steps=20, catchup_updates=5,
-                   checkpoint_every=0, eval_every=0, eval_episodes=1)
+                   checkpoint_every=0, eval_every=0, eval_episodes=1, capacity=1_000_000)  # default: the run's
     d = training.train(cfg, progress=False, quiet=True)
     train = read_csv(d / "train.csv")
     # action repeat 2 x 2 worlds = 4 env steps per agent step; 20 agent steps an episode

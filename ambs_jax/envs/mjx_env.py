@@ -452,6 +452,7 @@ class MJXEnv:
         if int(worlds) < 1:
             raise ValueError(f"worlds must be >= 1, got {worlds}")
         self.task, self.physics, self.worlds = task, physics, int(worlds)
+        self._state_of_data_jit = None  # from_dm_control's kinematics, jitted on first use
         if int(video_frames) < 0:
             raise ValueError(f"video_frames must be >= 0, got {video_frames}")
         self.video_frames = int(video_frames)
@@ -540,12 +541,16 @@ class MJXEnv:
     def from_dm_control(self, physics, bg_frame: int = 0) -> EnvState:
         """The EnvState of a dm-control physics of the same task (its data, and the task state its model holds),
         e.g. to continue one of its episodes in MJX; with a video background, at frame `bg_frame` (e.g. the
-        dm-control env's ``background.index``). Host-side, not jittable."""
+        dm-control env's ``background.index``). Host-side, not jittable; the kinematics run as one jitted program
+        (compiled once per env: op by op they were some 250 small compilations a model on a CPU), so every array
+        of the state is committed to the device, as a jitted step's outputs are (a mix recompiles the step)."""
         from mujoco import mjx
 
         ts = (jnp.asarray(self.taskdef.task_state_of(physics.model.ptr), jnp.float32) if self.taskdef.task_state_of
               else jnp.zeros((0,), jnp.float32))
-        return self.state_of_data(mjx.put_data(self.mj_model, physics.data.ptr), ts, bg_frame)
+        if self._state_of_data_jit is None:
+            self._state_of_data_jit = jax.jit(self.state_of_data)
+        return self._state_of_data_jit(mjx.put_data(self.mj_model, physics.data.ptr), ts, jnp.int32(bg_frame))
 
     def state_of_data(self, d, task_state, bg_frame=0) -> EnvState:
         """The EnvState of MJX data `d` (e.g. `mjx.put_data` of a dm-control physics) with its task state: the
