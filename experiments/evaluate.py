@@ -30,17 +30,19 @@ def main(argv=None) -> int:
 
     import jax
 
-    from ambs_jax import learner, training
+    from ambs_jax import learner
     from ambs_jax.checkpoint import Checkpointer, CheckpointError
     from ambs_jax.envs import GLBackendError, UnknownTaskError, make_env
     from ambs_jax.envs.backgrounds import BackgroundSourceError, make_background
+    from ambs_jax.evaluation import evaluate_envs
     from ambs_jax.logging import save_video
+    from ambs_jax.rundir import ResumeError, load_run_config, split_checkpoint_path
 
-    path, step = training.split_checkpoint_path(args.checkpoint)
+    path, step = split_checkpoint_path(args.checkpoint)
     try:
         if args.episodes < 1:
             raise ValueError("--episodes must be >= 1")
-        cfg = training.load_run_config(path)
+        cfg = load_run_config(path)
         envs = []
         for i in range(args.episodes):
             bg = make_background(args.background, "eval", args.source, seed=args.seed + i)
@@ -50,8 +52,8 @@ def main(argv=None) -> int:
         step = ck.latest_step() if step is None else step
         state, loop, _ = ck.restore(template, step=step)
         ck.close()
-        returns, frames = training.evaluate_envs(state, envs, record=args.video)
-    except (training.ResumeError, CheckpointError, UnknownTaskError, GLBackendError, BackgroundSourceError,
+        returns, frames = evaluate_envs(state, envs, record=args.video)
+    except (ResumeError, CheckpointError, UnknownTaskError, GLBackendError, BackgroundSourceError,
             ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -109,7 +109,7 @@ def main(argv=None) -> int:
     import matplotlib.pyplot as plt
 
     try:
-        from ambs_jax.training import expand_resume_dirs
+        from ambs_jax.rundir import expand_resume_dirs
 
         # a multi-seed group directory (experiments.run --seeds) stands for its seed<k> run directories
         groups = [(label, [str(d) for d in expand_resume_dirs(runs)]) for label, runs in parse_groups(ordered)]

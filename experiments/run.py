@@ -239,7 +239,7 @@ def config_from_args(ns: dict, base=None):
 
 def main(argv=None) -> int:
     ns = vars(build_parser().parse_args(argv))
-    from ambs_jax import training
+    from ambs_jax import rundir, training
     from ambs_jax.checkpoint import CheckpointError
     from ambs_jax.envs import GLBackendError, UnknownTaskError
     from ambs_jax.envs.backgrounds import BackgroundSourceError
@@ -249,8 +249,8 @@ def main(argv=None) -> int:
         seeds = ns.get("seeds")
         resume = ns.get("resume")
         if resume is not None:  # the flags apply on top of the (first) run's config; train() checks every run
-            resume = training.expand_resume_dirs(resume)
-            cfg = config_from_args(ns, base=training.load_run_config(resume[0]))
+            resume = rundir.expand_resume_dirs(resume)
+            cfg = config_from_args(ns, base=rundir.load_run_config(resume[0]))
         else:
             cfg = config_from_args(ns)
         if seeds is not None:

@@ -26,8 +26,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ambs_jax import replay, training
+from ambs_jax import replay, rundir, steps, training
 from ambs_jax.config import RunConfig
+from ambs_jax.envs import pool as env_pool
 from ambs_jax.envs.synthetic import SyntheticEnv
 from tests.conftest import restore_latest, state_template, tiny_config
 
@@ -80,20 +81,20 @@ class Recorder:
         monkeypatch.setattr(SyntheticEnv, "step", step)
         # make_act_fns returns these module globals (one device), looked up when train() starts
         for name in ("explore", "explore_worlds"):
-            real = getattr(training, name)
+            real = getattr(steps, name)
 
             def wrapped(states, obs, keys, step, _real=real):
                 a = _real(states, obs, keys, step)
                 rec.policy.append((int(step), np.array(obs, copy=True), np.array(a, copy=True)))
                 return a
 
-            monkeypatch.setattr(training, name, wrapped)
+            monkeypatch.setattr(steps, name, wrapped)
 
 
 def restore_replay(run_dir, stride: int = 1):
     """(replay buffer, loop dict) of the run's latest checkpoint."""
     cap = json.loads((run_dir / "config.json").read_text())["replay_capacity"]
-    cfg = training.load_run_config(run_dir)
+    cfg = rundir.load_run_config(run_dir)
     state_like = jax.eval_shape(lambda: state_template(cfg.learner, FRAME[:2] + (3 * K,), ACTION_DIM))
     buf_like = jax.eval_shape(lambda: replay.init(cap, FRAME, ACTION_DIM, EP, frame_stack=K, stride=stride,
                                                   check_memory=False))
@@ -242,7 +243,7 @@ def test_two_worlds_per_seed(tmp_path, monkeypatch):
     cfg = cfg_for(tmp_path, worlds_per_seed=2, env_steps=AR * 2 * 24, seed_steps=20)
     d = training.train(cfg, progress=False, quiet=True)
     buf, _ = restore_replay(d, stride=2)
-    logs = [rec.trans[training.world_seed(0, w)] for w in range(2)]
+    logs = [rec.trans[env_pool.world_seed(0, w)] for w in range(2)]
     assert [len(x) for x in logs] == [24, 24]
     assert not np.array_equal(logs[0][0]["obs"], logs[1][0]["obs"])
     check_replay(buf, logs, "2 worlds", policy=rec.policy, learn_from=10)

@@ -8,8 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ambs_jax import training
+from ambs_jax import rundir, steps, training
 from ambs_jax.config import RunConfig
+from ambs_jax.envs import pool as env_pool
 from ambs_jax.envs.pool import InProcessPool, ProcessPool
 from ambs_jax.logging import read_csv
 from experiments import run
@@ -125,13 +126,13 @@ def _poison(acc, step):
 
 def test_one_diverging_seed_is_reported_and_the_others_go_on(runs, tmp_path, monkeypatch):
     """Also the vmapped seed update (--seed-update vmap): its healthy seed matches the unrolled run's."""
-    real = training.train_step_vmap
+    real = steps.train_step_vmap
 
-    def poisoned(state, buffer, acc, schedule_step, batch_size):
-        state, acc = real(state, buffer, acc, schedule_step, batch_size=batch_size)
+    def poisoned(state, buffer, acc, schedule_step, batch_size, due=None):
+        state, acc = real(state, buffer, acc, schedule_step, batch_size=batch_size, due=due)
         return state, _poison(acc, state.step)
 
-    monkeypatch.setattr(training, "train_step_vmap", poisoned)
+    monkeypatch.setattr(steps, "train_step_vmap", poisoned)
     cfg = cfg_for(tmp_path, checkpoint_every=40, env_steps=160)
     dirs = training.train(cfg, seeds=[0, 1], seed_update="vmap", progress=False, quiet=True)
     report = json.loads((dirs[1] / "divergence.json").read_text())
@@ -148,20 +149,20 @@ def test_one_diverging_seed_is_reported_and_the_others_go_on(runs, tmp_path, mon
     assert list(tr["env_step"]) == [40, 80, 120]  # logged up to the diverged episode, then dropped
     assert restore(dirs[1], cfg)[1]["agent_step"] == 40  # its last good checkpoint is kept
 
-    def poison_all(state, buffer, acc, schedule_step, batch_size):
-        state, acc = real(state, buffer, acc, schedule_step, batch_size=batch_size)
+    def poison_all(state, buffer, acc, schedule_step, batch_size, due=None):
+        state, acc = real(state, buffer, acc, schedule_step, batch_size=batch_size, due=due)
         return state, dict(acc, q1=acc["q1"] * jnp.nan)
 
-    monkeypatch.setattr(training, "train_step_vmap", poison_all)
+    monkeypatch.setattr(steps, "train_step_vmap", poison_all)
     with pytest.raises(training.DivergenceError, match="the last one left"):
         training.train(cfg_for(tmp_path, run_name="all", env_steps=120), seeds=[0, 1], seed_update="vmap",
                        progress=False, quiet=True)
 
 
 def test_worker_processes_step_the_same_envs(tmp_path):
-    cfgs = training.seed_configs(cfg_for(tmp_path), [0, 1])
-    local = training.make_pool(cfgs, workers=False)
-    remote = training.make_pool(cfgs, workers=True)
+    cfgs = rundir.seed_configs(cfg_for(tmp_path), [0, 1])
+    local = env_pool.make_pool(cfgs, workers=False)
+    remote = env_pool.make_pool(cfgs, workers=True)
     try:
         assert isinstance(local, InProcessPool) and isinstance(remote, ProcessPool)
         assert local.spaces() == remote.spaces()
@@ -206,7 +207,7 @@ def test_workers_outlive_a_signal_to_the_process_group(tmp_path):
     import os
     import signal
 
-    pool = training.make_pool(training.seed_configs(cfg_for(tmp_path), [0, 1]), workers=True)
+    pool = env_pool.make_pool(rundir.seed_configs(cfg_for(tmp_path), [0, 1]), workers=True)
     try:
         for p in pool._procs:
             os.kill(p.pid, signal.SIGTERM)

@@ -26,10 +26,11 @@ import numpy as np
 import pytest
 
 import ambs_jax
-from ambs_jax import training
+from ambs_jax import steps, training
 from ambs_jax import checkpoint as checkpoint_mod
 from ambs_jax.checkpoint import CheckpointError, Checkpointer
 from ambs_jax.config import RunConfig, to_dict
+from ambs_jax.envs import pool as env_pool
 from ambs_jax.logging import read_csv
 from experiments import run
 from tests.conftest import restore_latest, state_template, tiny_config
@@ -222,14 +223,14 @@ class _SignalAtStep:
 
 def test_signal_on_an_episodes_last_step_keeps_that_episode(tmp_path, monkeypatch):
     """A stop request that lands on the step ending an episode logs the episode before checkpointing."""
-    real = training.make_envs
-    monkeypatch.setattr(training, "make_envs", lambda cfg: (lambda e: (_SignalAtStep(e[0], 40), e[1]))(real(cfg)))
+    real = env_pool.make_envs
+    monkeypatch.setattr(env_pool, "make_envs", lambda cfg: (lambda e: (_SignalAtStep(e[0], 40), e[1]))(real(cfg)))
     cfg = tiny(tmp_path, env_steps=120, checkpoint_every=0)
     d = training.train(cfg, progress=False, quiet=True)
     assert csv_env_steps(d / "train.csv") == [40, 80]  # the episode ending at the signal is in the log
     _, _, loop = restore_final(d, cfg)
     assert loop["agent_step"] == 40 and loop["episode"] == 2 and not loop["mid_episode"]
-    monkeypatch.setattr(training, "make_envs", real)
+    monkeypatch.setattr(env_pool, "make_envs", real)
     training.train(cfg, resume=d, progress=False, quiet=True)
     assert csv_env_steps(d / "train.csv") == [40, 80, 120]
 
@@ -238,7 +239,7 @@ def test_signal_on_an_episodes_last_step_keeps_that_episode(tmp_path, monkeypatc
 # divergence
 # ----------------------------------------------------------------------------------------------------------
 POISON_FROM_UPDATE = 65  # updates 1..59 end by env step 120; the episode ending at env step 160 holds 60..79
-REAL_TRAIN_STEP = training.train_step
+REAL_TRAIN_STEP = steps.train_step
 
 
 @partial(jax.jit, donate_argnums=0)
@@ -247,14 +248,14 @@ def _poison(acc, step):
     return dict(acc, critic_loss=acc["critic_loss"] * jnp.where(step >= POISON_FROM_UPDATE, jnp.nan, 1.0))
 
 
-def poisoned_train_step(state, buffer, acc, schedule_step, batch_size):
+def poisoned_train_step(state, buffer, acc, schedule_step, batch_size, due=None):
     # the real (already compiled) jitted update, then the jitted poison: no Python state, nothing recompiled
-    state, acc = REAL_TRAIN_STEP(state, buffer, acc, schedule_step, batch_size=batch_size)
+    state, acc = REAL_TRAIN_STEP(state, buffer, acc, schedule_step, batch_size=batch_size, due=due)
     return state, _poison(acc, state.step)
 
 
 def test_divergence_stops_with_report_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
-    monkeypatch.setattr(training, "train_step", poisoned_train_step)
+    monkeypatch.setattr(steps, "train_step", poisoned_train_step)
     cfg = tiny(tmp_path, checkpoint_every=40)  # checkpoints at agent steps 20, 40, 60, ... until the NaN
     d = tmp_path / "r"
     with pytest.raises(training.DivergenceError) as info:
@@ -534,7 +535,7 @@ def test_signal_during_the_catch_up_is_honoured_and_resume_finishes_it(tmp_path,
         return orig_enter(self)
 
     calls = {"n": 0}
-    orig_step = T.train_step
+    orig_step = steps.train_step
 
     def counting_step(*a, **k):
         calls["n"] += 1
@@ -543,14 +544,14 @@ def test_signal_during_the_catch_up_is_honoured_and_resume_finishes_it(tmp_path,
         return orig_step(*a, **k)
 
     monkeypatch.setattr(T._Stop, "__enter__", enter)
-    monkeypatch.setattr(T, "train_step", counting_step)
+    monkeypatch.setattr(steps, "train_step", counting_step)
     lc = LearnerConfig(num_filters=8, hidden_dim=32, model_hidden_dim=32, meta_hidden_dim=16)
     cfg = RunConfig(task="synthetic", env_steps=120, seed_steps=20, catchup_updates=200, batch_size=8,
                     eval_every=0, eval_episodes=1, checkpoint_every=0, log_dir=str(tmp_path), run_name="r",
                     episode_agent_steps=20, video=False, learner=lc)
     d = T.train(cfg, progress=False, quiet=True)
     assert calls["n"] <= 60 + T.CATCHUP_POLL  # stopped well before the 200 catch-up updates
-    monkeypatch.setattr(T, "train_step", orig_step)
+    monkeypatch.setattr(steps, "train_step", orig_step)
     T.train(cfg, resume=d, progress=False, quiet=True)
     _, state, _ = restore_final(d, cfg)
     # uninterrupted: 200 catch-up updates at agent step 20, then one per agent step 21..59

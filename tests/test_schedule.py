@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from ambs_jax import learner, training
+from ambs_jax import learner, steps, training
 from ambs_jax.config import RunConfig
 from ambs_jax.logging import read_csv
 from tests.conftest import restore_latest, state_template, synthetic_batch, tiny_config
@@ -57,8 +57,8 @@ def test_the_three_schedules_give_bit_equal_updates():
 
 def test_bad_schedule_names_the_flag():
     with pytest.raises(ValueError, match="--update-schedule"):
-        training.resolve_update_schedule("branchless")
-    assert training.resolve_update_schedule("auto") == ("host" if jax.default_backend() == "gpu" else "cond")
+        steps.resolve_update_schedule("branchless")
+    assert steps.resolve_update_schedule("auto") == ("host" if jax.default_backend() == "gpu" else "cond")
     with pytest.raises(ValueError, match="due="):
         learner._update(learner.create(tiny_config(), (84, 84, 9), 6, jax.random.PRNGKey(0)), synthetic_batch(2),
                         due="sometimes")

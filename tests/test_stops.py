@@ -16,8 +16,9 @@ import jax
 import numpy as np
 import pytest
 
-from ambs_jax import training
+from ambs_jax import steps, training
 from ambs_jax.config import RunConfig
+from ambs_jax.envs import pool as env_pool
 from ambs_jax.logging import read_csv
 from experiments import run
 from tests.conftest import restore_latest, state_template, tiny_config
@@ -50,12 +51,12 @@ class _SignalAtSteps:
         return out
 
 
-REAL_MAKE_ENVS = training.make_envs
+REAL_MAKE_ENVS = env_pool.make_envs
 
 
 def signal_env_at(monkeypatch, at):
     real = REAL_MAKE_ENVS
-    monkeypatch.setattr(training, "make_envs", lambda cfg: (lambda e: (_SignalAtSteps(e[0], at), e[1]))(real(cfg)))
+    monkeypatch.setattr(env_pool, "make_envs", lambda cfg: (lambda e: (_SignalAtSteps(e[0], at), e[1]))(real(cfg)))
 
 
 def rows(path):
@@ -109,7 +110,7 @@ def test_signals_mid_episode_twice_resume_as_if_never_stopped(tmp_path, monkeypa
     assert timing["agent_steps"] == 20 and timing["env_s"] > 0 and timing["learner_wait_s"] > 0
     assert timing["eval_s"] > 0 and timing["checkpoint_s"] > 0  # eval at env step 80, the stop's checkpoint
 
-    monkeypatch.setattr(training, "make_envs", REAL_MAKE_ENVS)
+    monkeypatch.setattr(env_pool, "make_envs", REAL_MAKE_ENVS)
     training.train(cfg, resume=d, progress=False, quiet=True)
     assert_same_run(d, ref, cfg_ref)
 
@@ -134,7 +135,7 @@ def test_signals_inside_the_catch_up_stop_between_updates_and_resume_exactly(tmp
     ref = training.train(cfg, progress=False, quiet=True)
     cfg = cfg.replace(run_name="r")
     d = tmp_path / "r"
-    real_step = training.train_step
+    real_step = steps.train_step
     calls = {"n": 0, "at": None}
 
     def signalling_step(*a, **k):
@@ -143,7 +144,7 @@ def test_signals_inside_the_catch_up_stop_between_updates_and_resume_exactly(tmp
             signal.raise_signal(signal.SIGTERM)
         return real_step(*a, **k)
 
-    monkeypatch.setattr(training, "train_step", signalling_step)
+    monkeypatch.setattr(steps, "train_step", signalling_step)
     done = 0
     for session, at in enumerate((12, 9)):
         calls.update(n=0, at=at)

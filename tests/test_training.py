@@ -5,9 +5,10 @@ import jax
 import numpy as np
 import pytest
 
-from ambs_jax import learner, training
+from ambs_jax import learner, rundir, training
 from ambs_jax.checkpoint import Checkpointer
 from ambs_jax.config import RunConfig
+from ambs_jax.envs import pool as env_pool
 from ambs_jax.logging import read_csv
 from experiments import plot, run
 from tests.conftest import restore_latest, state_template, tiny_config
@@ -167,10 +168,10 @@ def test_resume_reads_an_old_dmc_episode_length_as_unset(tmp_path, capsys):
 
     old = RunConfig(task="cheetah_run", episode_agent_steps=50)
     (tmp_path / "config.json").write_text(json.dumps({"ambs_jax_version": ambs_jax.__version__, "run": to_dict(old)}))
-    cfg = training.load_run_config(tmp_path)
+    cfg = rundir.load_run_config(tmp_path)
     assert cfg.episode_agent_steps is None and cfg.task == "cheetah_run"
     cfg.validate()
-    training.load_run_config(tmp_path)
+    rundir.load_run_config(tmp_path)
     err = capsys.readouterr().err
     assert err.count("episode_agent_steps=50") == 1 and "reading it as unset" in err
 
@@ -254,7 +255,7 @@ def test_evaluate_cli_scores_a_checkpoint(finished_run, capsys):
 
 def test_background_runs_train_and_evaluate_on_disjoint_clips():
     cfg = RunConfig(task="cheetah_run", background="video", eval_episodes=2)
-    env, evals = training.make_envs(cfg)
+    env, evals = env_pool.make_envs(cfg)
     try:
         train_keys = {c.key for c in env.background.clips}
         for e in evals:
@@ -269,4 +270,4 @@ def test_background_runs_train_and_evaluate_on_disjoint_clips():
         for e in [env, *evals]:
             e.close()
     with pytest.raises(ValueError, match="synthetic"):
-        training.make_envs(RunConfig(task="synthetic", background="video"))
+        env_pool.make_envs(RunConfig(task="synthetic", background="video"))

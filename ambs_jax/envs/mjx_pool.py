@@ -84,6 +84,10 @@ def video_clips(cfg, size: int = 84):
 
 
 class MJXPool:
+    """`ambs_jax.envs.pool.EnvPool` with every seed's worlds on the device (`on_device`)."""
+
+    on_device = True  # device observations; `step_on_device` leaves the rewards there too
+
     def __init__(self, cfgs, frame_stack: int = 3, render=None):
         from ambs_jax.config import resolve_mjx_physics
         from ambs_jax.envs import mjx_env
@@ -163,7 +167,7 @@ class MJXPool:
             out.append(jax.random.split(sub, per_seed))
         return self._put(jnp.concatenate(out))
 
-    # -- the pool interface (training.train) ----------------------------------------------------------------
+    # -- the pool interface (ambs_jax.envs.pool.EnvPool) ------------------------------------------------------
     def spaces(self):
         size = self.render_config.size
         return (self.env.action_repeat, (size, size, 3 * self.k), self.env.action_dim,
