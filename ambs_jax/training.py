@@ -299,7 +299,7 @@ def make_envs(cfg: RunConfig):
                 [make_env(cfg.task, cfg.seed + 10_000 + i, cfg.action_repeat, **kw) for i in range(cfg.eval_episodes)])
     train_bg, eval_bgs = None, [None] * cfg.eval_episodes
     if cfg.background != "none":
-        from ambs_jax.envs.backgrounds import make_background, make_backgrounds
+        from ambs_jax.envs.dmc.backgrounds import make_background, make_backgrounds
 
         kw = {} if cfg.eval_background_source is None else {"eval_source": cfg.eval_background_source}
         train_bg, first_eval = make_backgrounds(cfg.background, cfg.background_source, seed=cfg.seed,
@@ -333,7 +333,7 @@ def make_pool(cfgs, workers: bool | None = None):
         if workers:
             raise ValueError("--env-workers on needs --env-backend dmc: the mjx backend steps every seed's worlds "
                              "in one device call")
-        from ambs_jax.envs.mjx_pool import MJXPool
+        from ambs_jax.envs.mjx.pool import MJXPool
 
         return MJXPool(cfgs)
     if workers is None:

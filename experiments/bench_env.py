@@ -3,7 +3,7 @@ action repeat) and ray-traced (84x84, camera 0, the frame stack pushed) in one j
 
     python -m experiments.bench_env --tasks cheetah_run,walker_walk --worlds 1024,4096,8192 --out results/env_<card>.json
 
-The programs are the ones `--env-backend mjx` trains with (`ambs_jax.envs.mjx_pool.programs`). Timing: after one
+The programs are the ones `--env-backend mjx` trains with (`ambs_jax.envs.mjx.pool.programs`). Timing: after one
 compiling call and --warmup more, the median over --windows windows of --iters back-to-back calls, blocked at
 each window's end. Also prints dm-control's one-env rate for the same task when --dmc is given (rendering with
 this machine's GL backend).
@@ -26,13 +26,13 @@ def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int, render_ov
     import jax
     import jax.numpy as jnp
 
-    from ambs_jax.envs.mjx_pool import programs
-    from ambs_jax.envs.mjx_render import render_config
+    from ambs_jax.envs.mjx.pool import programs
+    from ambs_jax.envs.mjx.render import render_config
 
     t0 = time.perf_counter()
     rc = render_config(task, **(render_overrides or {}))
     if physics_only:  # the same worlds without pixels: what the render costs is the difference
-        from ambs_jax.envs.mjx_env import MJXEnv
+        from ambs_jax.envs.mjx.env import MJXEnv
 
         env = MJXEnv(task, physics=physics, worlds=n)
         vreset, vstep = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
@@ -65,7 +65,7 @@ def time_mjx(task: str, n: int, iters: int, windows: int, warmup: int, render_ov
     ms = 1e3 * float(np.median(per_call))
     # Warp's dropped-buffer bits over the timed calls: a world that overflowed stepped wrong dynamics, so a rate
     # with any is not a valid one (the contact buffer held one world's contacts until session 58)
-    from ambs_jax.envs.mjx_env import overflow_names
+    from ambs_jax.envs.mjx.env import overflow_names
 
     ovf = np.asarray(states.overflow).reshape(-1)
     bits = int(np.bitwise_or.reduce(ovf))
@@ -223,7 +223,7 @@ def main(argv=None) -> int:
         print(f"wrote {args.png}")
         return 0
     from ambs_jax.envs import ensure_gl_backend
-    from ambs_jax.envs.mjx_render import warp_error
+    from ambs_jax.envs.mjx.render import warp_error
 
     ensure_gl_backend()
     if missing := warp_error():

@@ -24,9 +24,9 @@ def frames(task: str, seed: int, steps: int, size: int, spp: int | None = None):
     """(dm-control frame, mjx frame) of one state, uint8 (size, size, 3) each."""
     import jax
 
-    from ambs_jax.envs import mjx_env
-    from ambs_jax.envs.dmc import split_task_name
-    from ambs_jax.envs.mjx_render import MJXRenderer, render_config
+    from ambs_jax.envs.mjx import env as mjx_env
+    from ambs_jax.envs.tasks import split_task_name
+    from ambs_jax.envs.mjx.render import MJXRenderer, render_config
     from dm_control import suite
 
     dm = suite.load(*split_task_name(task), task_kwargs={"random": seed})
@@ -54,7 +54,7 @@ def main(argv=None) -> int:
                    help="N x N rays per pixel instead of the preset's 3 x 3 (experiments.run --mjx-spp)")
     args = p.parse_args(argv)
     from ambs_jax.envs import ensure_gl_backend
-    from ambs_jax.envs.mjx_render import render_config, warp_error
+    from ambs_jax.envs.mjx.render import render_config, warp_error
 
     ensure_gl_backend()
     if missing := warp_error():
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ambs_jax.envs import mjx_env
+    from ambs_jax.envs.mjx import env as mjx_env
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     try:

@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     from ambs_jax import learner, training
     from ambs_jax.checkpoint import Checkpointer, CheckpointError
     from ambs_jax.envs import GLBackendError, UnknownTaskError, make_env
-    from ambs_jax.envs.backgrounds import BackgroundSourceError, make_background
+    from ambs_jax.envs.dmc.backgrounds import BackgroundSourceError, make_background
     from ambs_jax.logging import save_video
 
     path, step = training.split_checkpoint_path(args.checkpoint)

@@ -250,8 +250,8 @@ def main(argv=None) -> int:
     from ambs_jax import training
     from ambs_jax.checkpoint import CheckpointError
     from ambs_jax.envs import GLBackendError, UnknownTaskError
-    from ambs_jax.envs.backgrounds import BackgroundSourceError
-    from ambs_jax.envs.mjx_render import WarpUnavailableError
+    from ambs_jax.envs.dmc.backgrounds import BackgroundSourceError
+    from ambs_jax.envs.mjx.render import WarpUnavailableError
 
     try:
         seeds = ns.get("seeds")

@@ -47,7 +47,7 @@ def measure_cost(out: str, task: str, frames: int, seed: int, machine: str, argv
     import time
 
     from ambs_jax.envs import DMCEnv
-    from ambs_jax.envs.backgrounds import make_background
+    from ambs_jax.envs.dmc.backgrounds import make_background
 
     step_ms, extra_ms = {}, {}
     for mode in ("clean", "video", "davis"):
@@ -121,7 +121,7 @@ def main(argv=None) -> str:
     from PIL import Image, ImageDraw
 
     from ambs_jax.envs import DMCEnv
-    from ambs_jax.envs.backgrounds import blue_mask, make_background
+    from ambs_jax.envs.dmc.backgrounds import blue_mask, make_background
 
     tiles: list[list[np.ndarray]] = []
     for i, task in enumerate(args.tasks):

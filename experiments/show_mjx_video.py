@@ -30,8 +30,8 @@ def row(task: str, steps: int, seed: int, spp: int | None) -> tuple[list[np.ndar
     import jax.numpy as jnp
 
     from ambs_jax.envs import DMCEnv, mjx_env
-    from ambs_jax.envs.backgrounds import make_background
-    from ambs_jax.envs.mjx_render import MJXRenderer, composite_video, device_clip, render_config, video_observation
+    from ambs_jax.envs.dmc.backgrounds import make_background
+    from ambs_jax.envs.mjx.render import MJXRenderer, composite_video, device_clip, render_config, video_observation
 
     bg = make_background("video", "train", None, seed=seed)
     env = DMCEnv(task, seed=seed, background=bg)

@@ -19,8 +19,9 @@ from ambs_jax.envs import (
     make_env,
     valid_tasks,
 )
-from ambs_jax.envs import dmc
-from ambs_jax.envs.dmc import map_action_to_bounds, split_task_name
+from ambs_jax.envs.dmc import gl as dmc_gl
+from ambs_jax.envs.dmc.env import map_action_to_bounds
+from ambs_jax.envs.tasks import split_task_name
 
 
 def _raw_suite():
@@ -203,7 +204,7 @@ def test_gl_backend_failure_is_helpful(monkeypatch):
 
 def test_gl_backend_respects_preset(monkeypatch):
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
-    monkeypatch.setattr(dmc, "_library_loads", lambda name: True)  # whether or not this machine has libOSMesa
+    monkeypatch.setattr(dmc_gl, "_library_loads", lambda name: True)  # whether or not this machine has libOSMesa
     assert ensure_gl_backend(candidates=("nonexistent_backend",)) == "osmesa"
 
 
@@ -213,7 +214,7 @@ def test_preset_gl_backend_without_its_library_is_one_line(monkeypatch, tmp_path
     from experiments import run
 
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
-    monkeypatch.setattr(dmc, "_library_loads", lambda name: name != "OSMesa")  # libOSMesa not installed
+    monkeypatch.setattr(dmc_gl, "_library_loads", lambda name: name != "OSMesa")  # libOSMesa not installed
     with pytest.raises(GLBackendError) as info:
         ensure_gl_backend()
     msg = str(info.value)
@@ -225,13 +226,13 @@ def test_preset_gl_backend_without_its_library_is_one_line(monkeypatch, tmp_path
     assert err == f"error: {msg}\n", err
     assert not any(tmp_path.iterdir())
     monkeypatch.setenv("MUJOCO_GL", "egl")  # the other way round: libEGL missing names its package
-    monkeypatch.setattr(dmc, "_library_loads", lambda name: name != "EGL")
+    monkeypatch.setattr(dmc_gl, "_library_loads", lambda name: name != "EGL")
     with pytest.raises(GLBackendError, match=r"apt-get install libegl1\), or set MUJOCO_GL=osmesa"):
         ensure_gl_backend()
 
 
 def test_library_check_finds_a_library_that_exists():
-    assert dmc._library_loads("c") and not dmc._library_loads("surely_not_a_library_ambs_jax")
+    assert dmc_gl._library_loads("c") and not dmc_gl._library_loads("surely_not_a_library_ambs_jax")
 
 
 def test_renderer_gl_failure_is_one_line(cheetah, monkeypatch):

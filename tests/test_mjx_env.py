@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from ambs_jax.envs import ensure_gl_backend, mjx_env
-from ambs_jax.envs.dmc import split_task_name
+from ambs_jax.envs.tasks import split_task_name
 
 HORIZON = {"cartpole_swingup": 25, "cheetah_run": 50, "walker_walk": 7, "reacher_easy": 25,
            "finger_spin": 25, "ball_in_cup_catch": 25}  # agent steps compared

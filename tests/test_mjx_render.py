@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from ambs_jax.envs import ensure_gl_backend, mjx_env
-from ambs_jax.envs.dmc import split_task_name
+from ambs_jax.envs.tasks import split_task_name
 
-from ambs_jax.envs.mjx_render import MJXRenderer, RenderConfig, filtered_textures, light_poses, render_config
+from ambs_jax.envs.mjx.render import MJXRenderer, RenderConfig, filtered_textures, light_poses, render_config
 
 # mean |difference| per pixel against dm-control's 84 x 84 camera-0 frame of the same state, in [0, 1]. The
 # issue's bound is 12/255 = 0.047; measured (CPU; the same to 4 digits with mujoco-mjx 3.17 + warp-lang 1.18 and
@@ -98,7 +98,7 @@ def test_texture_filter_smooths_only_a_copy():
 
 
 def test_a_mismatched_mujoco_and_mjx_are_refused_clearly(monkeypatch, capsys, tmp_path):
-    from ambs_jax.envs import mjx_render
+    from ambs_jax.envs.mjx import render as mjx_render
 
     ok = [("4.1.0", "4.1.0"), ("4.1.2", "4.1.0"), ("4.0.1", "3.17.0"), ("3.17.0", "3.17.0"), ("4.2.0.dev1", "4.2.0")]
     assert [mjx_render.version_pair_error(a, b) for a, b in ok] == [None] * len(ok)
@@ -130,7 +130,7 @@ def test_mjx_training_run_writes_everything(tmp_path):
     from ambs_jax import training
     from ambs_jax.checkpoint import Checkpointer
     from ambs_jax.config import RunConfig
-    from ambs_jax.envs.mjx_pool import MJXPool
+    from ambs_jax.envs.mjx.pool import MJXPool
     from tests.conftest import tiny_config
 
     cfg = RunConfig(task="cartpole_swingup", env_backend="mjx", env_steps=1000, action_repeat=25, seed_steps=20,

@@ -6,9 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ambs_jax.envs import mjx_env
-from ambs_jax.envs.backgrounds import Clip, NaturalVideoBackground, composite_mask
-from ambs_jax.envs.mjx_render import background_frames, composite_video, device_clip, video_observation
+from ambs_jax.envs.mjx import env as mjx_env
+from ambs_jax.envs.dmc.backgrounds import Clip, NaturalVideoBackground, composite_mask
+from ambs_jax.envs.mjx.render import background_frames, composite_video, device_clip, video_observation
 
 
 def _tie_frames(rng, n=4, size=84):
@@ -120,7 +120,7 @@ def test_counter_over_a_whole_episode_is_not_rewound(video_env):
 def test_video_env_loads_the_recoloured_model():
     """The mjx model is the XML the dm-control backend's video mode loads (backgrounds.recolour_model_xml):
     the same skybox texture and geom / material colours, and unchanged dynamics."""
-    from ambs_jax.envs.backgrounds import load_suite_env
+    from ambs_jax.envs.dmc.backgrounds import load_suite_env
 
     for task in ("cheetah_run", "ball_in_cup_catch"):
         domain, name = task.rsplit("_", 1) if task != "ball_in_cup_catch" else ("ball_in_cup", "catch")
@@ -139,7 +139,7 @@ def test_rendered_frame_composited_as_dm_control():
     """A frame from MJX's Warp ray tracer (CPU device, one world) of a recoloured cheetah, composited on the
     device, equals the dm-control backend's masking of that same frame with the same background frame; the
     sky is replaced and the body kept."""
-    from ambs_jax.envs.mjx_render import MJXRenderer, RenderConfig
+    from ambs_jax.envs.mjx.render import MJXRenderer, RenderConfig
 
     pytest.importorskip("warp")
     env = mjx_env.MJXEnv("cheetah_run", video_frames=7)
@@ -164,7 +164,7 @@ def test_pool_runs_video_and_keeps_counters_through_resets_and_resume():
     pytest.importorskip("warp")
     pytest.importorskip("av")
     from ambs_jax.config import RunConfig
-    from ambs_jax.envs.mjx_pool import MJXPool
+    from ambs_jax.envs.mjx.pool import MJXPool
 
     cfg = RunConfig(task="cartpole_swingup", env_backend="mjx", background="video", eval_episodes=1, mjx_spp=1,
                     mjx_physics="jax").validate()

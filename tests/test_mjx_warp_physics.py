@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ambs_jax.envs import mjx_env
+from ambs_jax.envs.mjx import env as mjx_env
 from tests.test_mjx_env import HORIZON, assert_rollout_matches_dm_control
 
 # one worker compiles Warp's physics kernels for all of these (~20 s on a CPU, then ~10 s per model)
@@ -53,7 +53,7 @@ def test_warp_physics_rollout_matches_dm_control(task):
 
 def test_warp_physics_is_chosen_and_refused_clearly(tmp_path):
     from ambs_jax.config import RunConfig
-    from ambs_jax.envs.mjx_pool import MJXPool, programs
+    from ambs_jax.envs.mjx.pool import MJXPool, programs
 
     cfg = RunConfig(task="cartpole_swingup", env_backend="mjx", mjx_physics="warp", log_dir=str(tmp_path))
     pool = MJXPool([cfg.validate(), cfg.replace(seed=1).validate()])

@@ -1,4 +1,7 @@
-"""Environments: dm_control suite pixel tasks and a synthetic test task.
+"""Environments, by backend: `envs.dmc` (dm-control physics + OpenGL rendering, host-side; the background
+modes), `envs.mjx` (MJX / MuJoCo Warp physics + Warp ray tracing on the device), `envs.synthetic` (a rendering-free
+test task); shared: `envs.tasks` (the task table), `envs.pool` (seeds' envs behind one interface),
+`envs.framestack`.
 
 Importing this package does not import ``mujoco`` or ``dm_control``: they are
 imported lazily after `ensure_gl_backend` has chosen ``MUJOCO_GL``.
@@ -6,15 +9,9 @@ imported lazily after `ensure_gl_backend` has chosen ``MUJOCO_GL``.
 
 from __future__ import annotations
 
-from ambs_jax.envs.dmc import (
-    ACTION_REPEAT,
-    DEFAULT_ACTION_REPEAT,
-    DMCEnv,
-    GLBackendError,
-    UnknownTaskError,
-    ensure_gl_backend,
-    valid_tasks,
-)
+from ambs_jax.envs.dmc.env import DMCEnv
+from ambs_jax.envs.dmc.gl import GLBackendError, ensure_gl_backend
+from ambs_jax.envs.tasks import ACTION_REPEAT, DEFAULT_ACTION_REPEAT, UnknownTaskError, valid_tasks
 from ambs_jax.envs.synthetic import SyntheticEnv
 
 __all__ = [
@@ -36,7 +33,7 @@ def make_env(task: str, seed: int, action_repeat: int | None = None, background=
     Extra keyword arguments (``image_size``, ``frame_stack``, ``camera_id`` for
     DMC; ``image_size``, ``frame_stack``, ``action_dim``, ``episode_agent_steps``
     for synthetic) are passed on.  ``background`` (DMC only): ``None`` or an
-    object from `ambs_jax.envs.backgrounds.make_background`.
+    object from `ambs_jax.envs.dmc.backgrounds.make_background`.
     """
     if task.startswith("synthetic"):
         if background is not None:

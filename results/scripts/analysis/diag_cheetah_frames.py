@@ -6,8 +6,8 @@ import os
 import numpy as np, jax
 from ambs_jax.envs import ensure_gl_backend
 ensure_gl_backend()
-from ambs_jax.envs import mjx_env
-from ambs_jax.envs.mjx_render import MJXRenderer, render_config
+from ambs_jax.envs.mjx import env as mjx_env
+from ambs_jax.envs.mjx.render import MJXRenderer, render_config
 from dm_control import suite
 dm = suite.load("cheetah", "run", task_kwargs={"random": 0}); dm.reset()
 rng = np.random.default_rng(0)

@@ -31,8 +31,8 @@ import optax  # noqa: E402
 from dm_control import suite  # noqa: E402
 
 from ambs_jax import augment  # noqa: E402
-from ambs_jax.envs import mjx_env  # noqa: E402
-from ambs_jax.envs.mjx_render import MJXRenderer, render_config  # noqa: E402
+from ambs_jax.envs.mjx import env as mjx_env  # noqa: E402
+from ambs_jax.envs.mjx.render import MJXRenderer, render_config  # noqa: E402
 from ambs_jax.networks import MLP, ConvTrunk, EmbeddingHead  # noqa: E402
 
 

@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 R = Path(__file__).resolve().parents[2] / "raw"
 sys.path.insert(0, str(R.parents[1]))
-from ambs_jax.envs.mjx_env import has_contacts, load_model  # noqa: E402
+from ambs_jax.envs.mjx.env import has_contacts, load_model  # noqa: E402
 
 
 def rows(path, worlds):

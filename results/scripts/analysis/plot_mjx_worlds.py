@@ -16,8 +16,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 RES = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(RES.parent))
-from ambs_jax.envs.dmc import PAPER_TASKS as TASKS  # noqa: E402
-from ambs_jax.envs.mjx_env import has_contacts, load_model  # noqa: E402
+from ambs_jax.envs.tasks import PAPER_TASKS as TASKS  # noqa: E402
+from ambs_jax.envs.mjx.env import has_contacts, load_model  # noqa: E402
 
 SOURCES = ["raw/h100_20261216/env_mjx_warp.json", "raw/h200_20261216_s19/env_mjx_warp_1024.json",
            "raw/h100_20261216_s20/env_mjx_warp_8192.json", "raw/h100_20261221_s56/env_mjx_warp_8192.json",

@@ -49,8 +49,8 @@ def programs(task: str, action_repeat: int | None, n_worlds: int, frame_stack: i
     bg_frame) and step(states, stacks, actions, live, clip) take the clip (T, H, W) uint8 on the device (an
     argument, not a constant of the program) and each world's previous counter (< 0: a random start), and
     composite every rendered frame (`mjx_render.composite_video`)."""
-    from ambs_jax.envs import mjx_env
-    from ambs_jax.envs.mjx_render import MJXRenderer, video_observation
+    from ambs_jax.envs.mjx import env as mjx_env
+    from ambs_jax.envs.mjx.render import MJXRenderer, video_observation
 
     env = mjx_env.MJXEnv(task, action_repeat, physics, worlds=n_worlds, video_frames=video_frames)
     renderer = MJXRenderer(env, n_worlds, render)
@@ -74,8 +74,8 @@ def video_clips(cfg, size: int = 84):
     the backgrounds the dm-control backend's seed `cfg.seed` would make (`backgrounds.make_backgrounds`, the same
     sources, disjointness check and shuffled concatenation; its first evaluation env's for evaluation). All seeds'
     worlds share them, each world at its own frame."""
-    from ambs_jax.envs.backgrounds import make_backgrounds
-    from ambs_jax.envs.mjx_render import device_clip
+    from ambs_jax.envs.dmc.backgrounds import make_backgrounds
+    from ambs_jax.envs.mjx.render import device_clip
 
     kw = {} if cfg.eval_background_source is None else {"eval_source": cfg.eval_background_source}
     train_bg, eval_bg = make_backgrounds("video", cfg.background_source, seed=cfg.seed,
@@ -86,8 +86,8 @@ def video_clips(cfg, size: int = 84):
 class MJXPool:
     def __init__(self, cfgs, frame_stack: int = 3, render=None):
         from ambs_jax.config import resolve_mjx_physics
-        from ambs_jax.envs import mjx_env
-        from ambs_jax.envs.mjx_render import render_config, require_warp
+        from ambs_jax.envs.mjx import env as mjx_env
+        from ambs_jax.envs.mjx.render import render_config, require_warp
 
         cfg = cfgs[0]
         mjx_env.check_task(cfg.task)
@@ -127,7 +127,7 @@ class MJXPool:
     def _check_overflow(self, states, which: str) -> None:
         """At an episode's end (the host reads the device then anyway): warn, once per kind of world, if MuJoCo
         Warp dropped contacts or constraint rows in any world this episode (`EnvState.overflow`)."""
-        from ambs_jax.envs.mjx_env import DROPPED_OVERFLOWS, overflow_names
+        from ambs_jax.envs.mjx.env import DROPPED_OVERFLOWS, overflow_names
 
         bits = np.asarray(states.overflow) & DROPPED_OVERFLOWS
         per_seed = bits.reshape(self.n, -1)
@@ -146,7 +146,7 @@ class MJXPool:
         """Seed k's Warp overflows this session, for its timing.json: the training episodes and the evaluations
         (all their episodes) in which MuJoCo Warp dropped contacts or constraint rows in any of the seed's worlds,
         and what it dropped (zeros and empty lists: every step was MuJoCo's physics)."""
-        from ambs_jax.envs.mjx_env import overflow_names
+        from ambs_jax.envs.mjx.env import overflow_names
 
         ep, bits = self.overflow_episodes, self.overflow_bits
         return {"physics": self.env.physics, "warp_overflow": {

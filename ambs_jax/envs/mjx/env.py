@@ -9,7 +9,7 @@ are written here in JAX from dm-control's task definitions.
 One environment step is dm-control's: its control timestep's worth of ``mj_step`` (walker 10, finger 2, the
 others 1), followed, as its "legacy" ``physics.step()`` does, by the position and velocity stages at the new state,
 so the reward reads the state the step lands in. An agent step repeats the action ``action_repeat`` times and sums
-the rewards (as `ambs_jax.envs.dmc.DMCEnv`); an episode is 1,000 environment steps.
+the rewards (as `ambs_jax.envs.dmc.env.DMCEnv`); an episode is 1,000 environment steps.
 
 ``MJXEnv(task, physics="warp")`` (``experiments.run --mjx-physics warp``) runs the simulator steps in MuJoCo Warp
 instead, the library the renderer already uses; resets (rare) and the kinematics after a step stay in JAX, so a
@@ -29,7 +29,7 @@ Everything is a pure function of an immutable `EnvState`; batch worlds with ``ja
 and loads the XML recoloured as the dm-control backend's ``--background video`` does; `mjx_render.composite_video`
 applies the mask to the rendered frames.
 
-Pixels come from MJX's ray tracer (`ambs_jax.envs.mjx_render`), and `ambs_jax.envs.mjx_pool` makes both a
+Pixels come from MJX's ray tracer (`ambs_jax.envs.mjx.render`), and `ambs_jax.envs.mjx.pool` makes both a
 training env pool (`experiments.run --env-backend mjx`). Tasks: the paper's six (cartpole_swingup, cheetah_run,
 walker_walk, reacher_easy, finger_spin, ball_in_cup_catch; its string is a spatial tendon, which MJX simulates).
 """
@@ -45,8 +45,8 @@ import numpy as np
 from flax import struct
 
 from ambs_jax.config import MJX_PHYSICS
-from ambs_jax.envs.dmc import (ACTION_REPEAT, DEFAULT_ACTION_REPEAT, SUITE_EPISODE_SIM_STEPS, ensure_gl_backend,
-                               split_task_name)
+from ambs_jax.envs.dmc.gl import ensure_gl_backend
+from ambs_jax.envs.tasks import ACTION_REPEAT, DEFAULT_ACTION_REPEAT, SUITE_EPISODE_SIM_STEPS, split_task_name
 
 # MuJoCo Warp's overflow bits (mujoco_warp.OverflowType) that mean it dropped something, and what it dropped: NEFC (1),
 # NJMAX_NNZ (2), BROADPHASE (4), NARROWPHASE (8), CCD (16), HFIELD (32), NVMAX (128), EPA_HORIZON (256); not its
@@ -388,7 +388,7 @@ def load_model(task: str, recolour: bool = False):
     module = importlib.import_module(f"dm_control.suite.{TASKS[task].domain}")
     xml, assets = module.get_model_and_assets(**TASKS[task].model_kwargs)
     if recolour:
-        from ambs_jax.envs.backgrounds import recolour_model_xml
+        from ambs_jax.envs.dmc.backgrounds import recolour_model_xml
 
         xml, assets = recolour_model_xml(xml, assets, TASKS[task].domain)
     model = mujoco.MjModel.from_xml_string(xml.decode() if isinstance(xml, bytes) else xml, assets)
@@ -461,7 +461,7 @@ class MJXEnv:
         self.n_sub_steps = control_sub_steps(task)
         self.model = mjx.put_model(self.mj_model)
         if physics == "warp":  # the simulator steps run in MuJoCo Warp; resets and kinematics stay in JAX
-            from ambs_jax.envs.mjx_render import require_warp
+            from ambs_jax.envs.mjx.render import require_warp
 
             require_warp()
             if self.taskdef.world_model and has_contacts(self.mj_model):

@@ -16,56 +16,16 @@ Rendering needs an OpenGL backend chosen *before* ``mujoco`` / ``dm_control``
 are imported (both read ``MUJOCO_GL`` at import time). `ensure_gl_backend` does
 that, and this module imports ``mujoco`` and ``dm_control`` lazily, after it.
 """
-
 from __future__ import annotations
 
-import ctypes
-import difflib
 import math
-import os
-import subprocess
-import sys
-import warnings
-from typing import Sequence
 
 import numpy as np
 
 from ambs_jax.envs.framestack import pushed, repeated
+from ambs_jax.envs.dmc.gl import renderer_error
+from ambs_jax.envs.tasks import ACTION_REPEAT, DEFAULT_ACTION_REPEAT, SUITE_EPISODE_SIM_STEPS, split_task_name, suite_module
 
-__all__ = [
-    "ACTION_REPEAT",
-    "DEFAULT_ACTION_REPEAT",
-    "PAPER_TASKS",
-    "DMCEnv",
-    "GLBackendError",
-    "UnknownTaskError",
-    "ensure_gl_backend",
-    "map_action_to_bounds",
-    "split_task_name",
-    "valid_tasks",
-]
-
-# Action repeat per task, as in PlaNet / DrQ / DBC / AMBS.
-ACTION_REPEAT = {
-    "cartpole_swingup": 8,
-    "finger_spin": 2,
-    "cheetah_run": 4,
-    "walker_walk": 2,
-    "reacher_easy": 4,
-    "ball_in_cup_catch": 4,
-}
-
-# Default action repeat for any other suite task.  PlaNet (Hafner et al., 2019)
-# and DrQ (Kostrikov et al., 2020) use 2 for every task outside their tuned
-# list (walker, finger), so we follow that convention.
-DEFAULT_ACTION_REPEAT = 2
-
-# The six tasks of the paper, listed first in error messages / valid_tasks().
-PAPER_TASKS = tuple(ACTION_REPEAT)
-
-# Suite episodes are 1000 simulator (control) steps.  Used as our own time limit
-# for the few tasks whose time limit is infinite (lqr).
-SUITE_EPISODE_SIM_STEPS = 1000
 
 # Domains rendered from camera 2 instead of camera 0 (PlaNet / DrQ convention).
 _CAMERA_2_DOMAINS = ("quadruped",)
@@ -73,209 +33,6 @@ _CAMERA_2_DOMAINS = ("quadruped",)
 # Bounds larger than this (or non-finite) are treated as "unbounded" in
 # `map_action_to_bounds` (e.g. lqr uses +-1e10).
 _UNBOUNDED = 1e6
-
-
-class GLBackendError(RuntimeError):
-    """No working OpenGL backend for MuJoCo offscreen rendering was found."""
-
-
-class UnknownTaskError(ValueError):
-    """The task name is not a dm_control suite task (``<domain>_<task>``)."""
-
-
-# --------------------------------------------------------------------------
-# OpenGL backend selection
-# --------------------------------------------------------------------------
-
-_DEFAULT_GL_CANDIDATES = ("egl", "osmesa")
-_GL_CACHE: dict[tuple[str, ...], str] = {}
-
-_GL_PROBE = """
-import mujoco
-model = mujoco.MjModel.from_xml_string(
-    '<mujoco><worldbody><light pos="0 0 3"/><geom type="sphere" size="0.1"/>'
-    '</worldbody></mujoco>')
-data = mujoco.MjData(model)
-mujoco.mj_forward(model, data)
-renderer = mujoco.Renderer(model, 8, 8)
-renderer.update_scene(data)
-pixels = renderer.render()
-assert pixels.shape == (8, 8, 3), pixels.shape
-renderer.close()
-print("ok")
-"""
-
-
-def _set_backend_env(backend: str) -> None:
-    os.environ["MUJOCO_GL"] = backend
-    if backend in ("egl", "osmesa"):
-        os.environ["PYOPENGL_PLATFORM"] = backend
-
-
-# MUJOCO_GL backend -> (the library PyOpenGL loads for it, the Debian/Ubuntu package that installs it, the other
-# backend to suggest)
-_GL_LIBRARIES = {"osmesa": ("OSMesa", "libosmesa6", "egl"), "egl": ("EGL", "libegl1", "osmesa")}
-
-
-def _library_loads(name: str) -> bool:
-    """Whether lib<name>.so (or a versioned lib<name>.so.N) loads, the names PyOpenGL's loader tries."""
-    base = f"lib{name}.so"
-    for filename in [base] + [f"{base}.{i}" for i in range(9, -1, -1)]:
-        try:
-            ctypes.CDLL(filename)
-            return True
-        except OSError:
-            continue
-    return False
-
-
-def check_gl_library(backend: str) -> None:
-    """Raise a one-line `GLBackendError` if ``MUJOCO_GL=backend`` needs a library that cannot be loaded
-    (otherwise the first render fails deep in PyOpenGL with a NullFunctionError)."""
-    if backend not in _GL_LIBRARIES or not sys.platform.startswith("linux"):
-        return
-    lib, package, other = _GL_LIBRARIES[backend]
-    if not _library_loads(lib):
-        raise GLBackendError(
-            f"MUJOCO_GL={backend} needs the lib{lib} library, which is not installed (or not on the library "
-            f"path): install it (Debian/Ubuntu: apt-get install {package}), or set MUJOCO_GL={other}, or unset "
-            "MUJOCO_GL to let ambs_jax probe for a working backend")
-
-
-def _renderer_error(e: BaseException) -> GLBackendError:
-    """The one-line GLBackendError for an OpenGL failure creating a ``mujoco.Renderer``."""
-    backend = os.environ.get("MUJOCO_GL", "?")
-    hint = ""
-    if backend in _GL_LIBRARIES:
-        lib, package, other = _GL_LIBRARIES[backend]
-        hint = f" (Debian/Ubuntu: apt-get install {package}), or set MUJOCO_GL={other}"
-    first = str(e).strip().split("\n")[0][:300]
-    return GLBackendError(f"MUJOCO_GL={backend}: MuJoCo cannot create an OpenGL renderer ({type(e).__name__}: "
-                          f"{first}): install a working OpenGL library for it{hint}")
-
-
-def ensure_gl_backend(candidates: Sequence[str] = _DEFAULT_GL_CANDIDATES, timeout_s: float = 120.0) -> str:
-    """Select a working headless OpenGL backend for MuJoCo and return its name.
-
-    If ``MUJOCO_GL`` is already set in ``os.environ`` it is respected as is (only
-    checked, for ``egl`` and ``osmesa``, that the library it needs loads).
-    Otherwise each candidate (default: ``"egl"``, then ``"osmesa"``) is tried in a
-    short subprocess that creates a tiny ``mujoco.Renderer`` and renders once;
-    the first that works is written to ``os.environ["MUJOCO_GL"]`` (and
-    ``PYOPENGL_PLATFORM``) and cached for the process.
-
-    Must be called before ``mujoco`` / ``dm_control`` are imported, since they
-    read ``MUJOCO_GL`` at import time.
-
-    Raises:
-      GLBackendError: if no candidate works; the message says what to install
-        and includes the stderr of the failed attempts. Also (one line) if the
-        preset ``MUJOCO_GL`` needs a library that is not installed.
-    """
-    preset = os.environ.get("MUJOCO_GL")
-    if preset:
-        check_gl_library(preset)
-        return preset
-    key = tuple(candidates)
-    if key in _GL_CACHE:
-        _set_backend_env(_GL_CACHE[key])
-        return _GL_CACHE[key]
-
-    failures: list[str] = []
-    for backend in key:
-        env = dict(os.environ)
-        env["MUJOCO_GL"] = backend
-        if backend in ("egl", "osmesa"):
-            env["PYOPENGL_PLATFORM"] = backend
-        else:
-            env.pop("PYOPENGL_PLATFORM", None)
-        try:
-            proc = subprocess.run(
-                [sys.executable, "-c", _GL_PROBE],
-                env=env,
-                capture_output=True,
-                text=True,
-                timeout=timeout_s,
-            )
-        except subprocess.TimeoutExpired:
-            failures.append(f"--- MUJOCO_GL={backend}: timed out after {timeout_s:.0f} s")
-            continue
-        if proc.returncode == 0 and "ok" in proc.stdout:
-            if "mujoco" in sys.modules or "dm_control" in sys.modules:
-                warnings.warn(
-                    "mujoco/dm_control were imported before ensure_gl_backend() chose "
-                    f"MUJOCO_GL={backend!r}; they may already have picked another backend.",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
-            _set_backend_env(backend)
-            _GL_CACHE[key] = backend
-            return backend
-        stderr = (proc.stderr or "").strip()
-        if len(stderr) > 2000:
-            stderr = "...\n" + stderr[-2000:]
-        failures.append(f"--- MUJOCO_GL={backend}: exit code {proc.returncode}\n{stderr}")
-
-    raise GLBackendError(
-        "No working OpenGL backend for MuJoCo offscreen rendering "
-        f"(tried MUJOCO_GL in {list(key)}).\n"
-        "Install one of:\n"
-        "  * EGL (preferred):  Debian/Ubuntu `apt-get install libegl1 libgl1` "
-        "(on NVIDIA GPU machines the driver's EGL library, libnvidia-egl / libEGL_nvidia, is used)\n"
-        "  * OSMesa (CPU):     Debian/Ubuntu `apt-get install libosmesa6`\n"
-        "or set MUJOCO_GL yourself (egl, osmesa or glfw) to skip this probe.\n"
-        "Failed attempts:\n" + "\n".join(failures)
-    )
-
-
-# --------------------------------------------------------------------------
-# Task names
-# --------------------------------------------------------------------------
-
-
-def _suite():
-    ensure_gl_backend()
-    from dm_control import suite  # noqa: PLC0415  (lazy: after the GL backend is set)
-
-    return suite
-
-
-def _task_table() -> dict[str, tuple[str, str]]:
-    table: dict[str, tuple[str, str]] = {}
-    for domain, task in _suite().ALL_TASKS:
-        table.setdefault(f"{domain}_{task}", (domain, task))
-    return table
-
-
-def valid_tasks(include_synthetic: bool = False) -> list[str]:
-    """Accepted task names: the six paper tasks first, then every other
-    ``dm_control.suite.ALL_TASKS`` entry as ``<domain>_<task>``.  With
-    ``include_synthetic`` also the synthetic test tasks accepted by `make_env`."""
-    names = list(PAPER_TASKS) + [n for n in _task_table() if n not in PAPER_TASKS]
-    if include_synthetic:
-        names += ["synthetic", "synthetic_short"]
-    return names
-
-
-def split_task_name(name: str) -> tuple[str, str]:
-    """``"ball_in_cup_catch" -> ("ball_in_cup", "catch")`` (domains may contain
-    underscores, so the split is found by matching the suite's task list)."""
-    table = _task_table()
-    if name in table:
-        return table[name]
-    names = valid_tasks()
-    close = difflib.get_close_matches(name, names, n=3, cutoff=0.5)
-    hint = f" Did you mean {close[0]!r}?" if close else ""
-    if len(close) > 1:
-        hint += f" (other close matches: {', '.join(repr(c) for c in close[1:])})"
-    others = [n for n in names if n not in PAPER_TASKS]
-    raise UnknownTaskError(
-        f"Unknown task {name!r}.{hint}\n"
-        f"Paper tasks: {', '.join(PAPER_TASKS)}.\n"
-        "Every dm_control.suite.ALL_TASKS entry is accepted as '<domain>_<task>': "
-        f"{', '.join(others)}.\n"
-        "('synthetic*' names are accepted by make_env for rendering-free tests.)"
-    )
 
 
 # --------------------------------------------------------------------------
@@ -315,7 +72,7 @@ class DMCEnv:
       frame_stack: number of stacked frames (channels last, oldest first).
       camera_id: defaults to 0 (2 for quadruped domains, as PlaNet/DrQ do).
       background: ``None`` (clean frames) or a background from
-        `ambs_jax.envs.backgrounds.make_background`: ``"video"`` mode recolours
+        `ambs_jax.envs.dmc.backgrounds.make_background`: ``"video"`` mode recolours
         the model and composites every rendered frame (B-dominant pixels
         replaced), ``"davis"`` mode plays the video in the skybox texture.  The
         background advances one frame per agent step (and per reset).
@@ -341,7 +98,7 @@ class DMCEnv:
             raise ValueError(f"image_size must be >= 1, got {image_size}")
         self.task = task
         self.domain, self.task_name = split_task_name(task)  # also ensures the GL backend
-        suite = _suite()
+        suite = suite_module()
 
         self.seed = int(seed)
         self.action_repeat = int(action_repeat if action_repeat is not None else ACTION_REPEAT.get(task, DEFAULT_ACTION_REPEAT))
@@ -397,7 +154,7 @@ class DMCEnv:
             except Exception as e:  # noqa: BLE001  PyOpenGL's errors (NullFunctionError, ...) share no base class
                 if not (isinstance(e, (ImportError, RuntimeError)) or type(e).__module__.startswith("OpenGL")):
                     raise  # e.g. a ValueError: a size above the model's offscreen buffer, not a GL problem
-                raise _renderer_error(e) from e
+                raise renderer_error(e) from e
             self._renderers[size] = entry
         return entry[1]
 
