@@ -29,7 +29,8 @@ def row(task: str, steps: int, seed: int, spp: int | None) -> tuple[list[np.ndar
     import jax
     import jax.numpy as jnp
 
-    from ambs_jax.envs import DMCEnv, mjx_env
+    from ambs_jax.envs import DMCEnv
+    from ambs_jax.envs.mjx import env as mjx_env
     from ambs_jax.envs.dmc.backgrounds import make_background
     from ambs_jax.envs.mjx.render import MJXRenderer, composite_video, device_clip, render_config, video_observation
 

@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ambs_jax.envs import ensure_gl_backend, mjx_env
+from ambs_jax.envs import ensure_gl_backend
+from ambs_jax.envs.mjx import env as mjx_env
 from ambs_jax.envs.tasks import split_task_name
 
 HORIZON = {"cartpole_swingup": 25, "cheetah_run": 50, "walker_walk": 7, "reacher_easy": 25,

@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ambs_jax.envs import ensure_gl_backend, mjx_env
+from ambs_jax.envs import ensure_gl_backend
+from ambs_jax.envs.mjx import env as mjx_env
 from ambs_jax.envs.tasks import split_task_name
 
 from ambs_jax.envs.mjx.render import MJXRenderer, RenderConfig, filtered_textures, light_poses, render_config
