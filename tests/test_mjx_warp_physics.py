@@ -83,6 +83,9 @@ def test_warp_physics_is_chosen_and_refused_clearly(tmp_path):
 
 
 def test_dropped_overflow_bits_are_mujoco_warps():
+    from ambs_jax.envs import ensure_gl_backend
+
+    ensure_gl_backend()  # before mujoco's first import, as every test: else later renders in this worker fail
     from mujoco.mjx.warp import mujoco_warp as mjwp
 
     kinds = mjwp.OverflowType
