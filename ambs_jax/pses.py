@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 
 from ambs_jax import augment
+from ambs_jax.random_frames import uniform_bytes
 
 EPS = 1e-9
 sg = jax.lax.stop_gradient
@@ -217,7 +218,7 @@ def synthetic_data(key, n_traj: int, traj_len: int, obs_shape: tuple, action_dim
     """Random trajectories (uniform frames, uniform actions) paired (0, 1), (2, 3), ... with their PSM: the
     benchmark's and the tests' stand-in for `pses_data.collect`."""
     k_obs, k_act = jax.random.split(key)
-    obs = jax.random.bits(k_obs, (n_traj, traj_len) + tuple(obs_shape), jnp.uint8)
+    obs = uniform_bytes(k_obs, (n_traj, traj_len) + tuple(obs_shape))
     action = jax.random.uniform(k_act, (n_traj, traj_len, action_dim), jnp.float32, -1.0, 1.0)
     n_pairs = max(1, n_traj // 2) if n_pairs is None else n_pairs
     pairs = jnp.stack([jnp.arange(n_pairs) * 2 % n_traj, (jnp.arange(n_pairs) * 2 + 1) % n_traj], axis=1)

@@ -42,6 +42,7 @@ import numpy as np  # noqa: E402
 from ambs_jax import agents, learner, pses, replay  # noqa: E402
 from ambs_jax import config as _config  # noqa: E402
 from ambs_jax.config import CONV_IMPLS, LOSS_FORMS, LearnerConfig  # noqa: E402
+from ambs_jax.random_frames import uniform_bytes  # noqa: E402
 from ambs_jax.types import Sequences  # noqa: E402
 from experiments.timing import median_window  # noqa: E402
 
@@ -198,10 +199,10 @@ def resolve(ns: argparse.Namespace) -> argparse.Namespace:
 def _synthetic(key, lead: tuple) -> learner.Batch:
     ko, kn, ka, kr = jax.random.split(key, 4)
     return learner.Batch(
-        obs=jax.random.bits(ko, lead + OBS_SHAPE, jnp.uint8),
+        obs=uniform_bytes(ko, lead + OBS_SHAPE),
         action=jax.random.uniform(ka, lead + (ACTION_DIM,), jnp.float32, -1.0, 1.0),
         reward=jax.random.uniform(kr, lead, jnp.float32, 0.0, 4.0),
-        next_obs=jax.random.bits(kn, lead + OBS_SHAPE, jnp.uint8),
+        next_obs=uniform_bytes(kn, lead + OBS_SHAPE),
     )
 
 
@@ -214,7 +215,7 @@ def synthetic_sequences(key, batch_size: int, length: int):
     """SLAC's batch: `batch_size` windows of `length` transitions of uniform uint8 frames (cheetah_run's shapes)."""
     kf, ka, kr = jax.random.split(key, 3)
     return Sequences(
-        frames=jax.random.bits(kf, (batch_size, length + 1) + FRAME_SHAPE, jnp.uint8),
+        frames=uniform_bytes(kf, (batch_size, length + 1) + FRAME_SHAPE),
         action=jax.random.uniform(ka, (batch_size, length, ACTION_DIM), jnp.float32, -1.0, 1.0),
         reward=jax.random.uniform(kr, (batch_size, length), jnp.float32, 0.0, 4.0))
 
@@ -555,8 +556,8 @@ def _prefill(buf: replay.ReplayBuffer, key, n: int) -> replay.ReplayBuffer:
     kf, k0, ka, kr = jax.random.split(key, 4)
     idx = jnp.arange(n, dtype=jnp.int32)
     return buf.replace(
-        frames=buf.frames.at[:n].set(jax.random.bits(kf, (n,) + FRAME_SHAPE, jnp.uint8)),
-        first_frames=buf.first_frames.at[:n_eps].set(jax.random.bits(k0, (n_eps,) + FRAME_SHAPE, jnp.uint8)),
+        frames=buf.frames.at[:n].set(uniform_bytes(kf, (n,) + FRAME_SHAPE)),
+        first_frames=buf.first_frames.at[:n_eps].set(uniform_bytes(k0, (n_eps,) + FRAME_SHAPE)),
         action=buf.action.at[:n].set(jax.random.uniform(ka, (n, ACTION_DIM), jnp.float32, -1.0, 1.0)),
         reward=buf.reward.at[:n].set(jax.random.uniform(kr, (n,), jnp.float32, 0.0, 4.0)),
         episode=buf.episode.at[:n].set(idx // length),
