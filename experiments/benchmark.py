@@ -44,7 +44,7 @@ from ambs_jax import config as _config  # noqa: E402
 from ambs_jax.config import CONV_IMPLS, LOSS_FORMS, LearnerConfig  # noqa: E402
 from ambs_jax.random_frames import uniform_bytes  # noqa: E402
 from ambs_jax.types import Sequences  # noqa: E402
-from experiments.timing import median_window  # noqa: E402
+from experiments.timing import git_commit, median_window  # noqa: E402
 
 # agent presets (sac, drq, dbc, ...) where this version of the library has them; else AMBS only
 AGENTS = tuple(getattr(_config, "AGENTS", ("ambs",))) if hasattr(_config, "agent_config") else ("ambs",)
@@ -758,6 +758,7 @@ def _result(ns, args, dev, cfg, records, seed_records, stages, render_records, r
         "versions": _versions(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "command": "python -m experiments.benchmark" + "".join(" " + shlex.quote(a) for a in args),
+        "git_commit": git_commit(),
         "config": {
             "agent": ns.agent,
             "loss_form": ns.loss_form,

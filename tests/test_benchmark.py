@@ -26,6 +26,8 @@ def test_benchmark_quick(tmp_path):
     for v in ("jax", "flax", "optax"):
         assert r["versions"][v]
     assert r["command"].startswith("python -m experiments.benchmark --quick") and r["complete"] is True
+    # the commit measured (a clean clone is a git checkout): 40 hex digits, "-dirty" with uncommitted changes
+    assert len(r["git_commit"].removesuffix("-dirty")) == 40, r["git_commit"]
     assert r["config"]["agent"] == "ambs" and r["config"]["precision"] == "float32"
     # K = 1 under each schedule (host: the two compiled variants called in turn), then K = 2 (a scan: cond)
     assert [(x["batch_size"], x["fused_k"], x["schedule"], x["programs"]) for x in r["records"]] == [

@@ -1,6 +1,8 @@
-"""Issue 78's learning checks (session 66, cut by the GPU budget): SLAC and DrQ + PSEs, 3 seeds each, on
-cartpole_swingup and cheetah_run, against this project's own runs of the same task and settings and DrQ's
-published 100K figures. Writes results/learning/baselines_slac_pses.{png,json}.
+"""Issue 78's learning checks (cut by the GPU budget): SLAC and DrQ + PSEs, 3 seeds each, against this project's
+own runs of the same task and settings and DrQ's published 100K figures. One record per session's runs:
+session 66 (H100; both tasks, both agents, no SLAC pre-training) -> results/learning/baselines_slac_pses.{png,json};
+session 68 (H200; cartpole_swingup, SLAC with 20,000 model pre-training updates) ->
+results/learning/baselines_slac_pses_s68.{png,json}.
 
     python results/scripts/analysis/summarize_baselines.py
 """
@@ -18,7 +20,19 @@ import numpy as np  # noqa: E402
 from ambs_jax.logging import read_csv  # noqa: E402
 
 RES = Path(__file__).resolve().parents[2]
-RAW = RES / "raw" / "h100_20261223_s66_baselines"
+SESSIONS = {
+    "baselines_slac_pses": dict(
+        raw=RES / "raw" / "h100_20261223_s66_baselines", card="NVIDIA H100 80GB HBM3", date="2026-12-23",
+        tasks=("cartpole_swingup", "cheetah_run"), slac="SLAC (batch 256)",
+        command="bash results/scripts/gpu/gpu_baselines.sh start 100000 3 30000 530, then gpu_baselines.sh wait 415 "
+                "(cut: the session's device budget)"),
+    "baselines_slac_pses_s68": dict(
+        raw=RES / "raw" / "h200_20261224_s68_baselines", card="NVIDIA H200", date="2026-12-24",
+        tasks=("cartpole_swingup",), slac="SLAC (batch 256, 20K pre-training updates)",
+        command='SLAC_EXTRA="--catchup-updates 20000 --slac-pretrain-updates 20000" bash '
+                "results/scripts/gpu/gpu_baselines.sh start 100000 3 30000 260 cartpole_swingup, then "
+                "gpu_baselines.sh wait 515, gpu_baselines.sh stop (cut: the session's device budget)"),
+}
 DRQ_PUBLISHED_100K = {"cartpole_swingup": (759, 92), "cheetah_run": (344, 67)}  # Yarats et al. 2021, Table 1
 # this project's earlier runs, same settings (the AMBS paper's optimiser, batch 128), for the same env steps
 REFERENCES = {
@@ -39,18 +53,18 @@ def seeds_curve(run: Path) -> dict:
     return {"steps": steps, "returns": [[c[t] for c in curves] for t in steps], "n_seeds": len(curves)}
 
 
-def summarize() -> dict:
-    out = {"raw": str(RAW.relative_to(RES.parent)), "card": "NVIDIA H100 80GB HBM3", "date": "2026-12-23",
-           "command": "bash results/scripts/gpu/gpu_baselines.sh start 100000 3 30000 530, then gpu_baselines.sh "
-                      "wait 415 (cut: the session's device budget)", "tasks": {}}
-    for task in ("cartpole_swingup", "cheetah_run"):
+def summarize(rec: dict) -> dict:
+    raw = rec["raw"]
+    out = {"raw": str(raw.relative_to(RES.parent)), "card": rec["card"], "date": rec["date"],
+           "command": rec["command"], "slac_label": rec["slac"], "tasks": {}}
+    for task in rec["tasks"]:
         t = {}
         for agent in ("slac", "drq_pses"):
-            c = seeds_curve(RAW / f"{task}-{agent}")
+            c = seeds_curve(raw / f"{task}-{agent}")
             last = c["returns"][-1]
             t[agent] = {**c, "last_step": c["steps"][-1], "last_mean": float(np.mean(last)),
                         "last_std": float(np.std(last))}
-        t["drq_policy"] = eval_curve(RAW / f"{task}-drq_policy")
+        t["drq_policy"] = eval_curve(raw / f"{task}-drq_policy")
         label, ref = REFERENCES[task]
         t["reference"] = {"label": label, **seeds_curve(ref)}
         t["drq_published_100k"] = DRQ_PUBLISHED_100K[task]
@@ -59,9 +73,10 @@ def summarize() -> dict:
 
 
 def plot(s: dict, png: Path) -> None:
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    for ax, (task, t) in zip(axes, s["tasks"].items()):
-        for key, label, color in (("slac", "SLAC (batch 256)", "tab:purple"), ("drq_pses", "DrQ + PSEs", "tab:green"),
+    n = len(s["tasks"])
+    fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 4.2), squeeze=False)
+    for ax, (task, t) in zip(axes[0], s["tasks"].items()):
+        for key, label, color in (("slac", s["slac_label"], "tab:purple"), ("drq_pses", "DrQ + PSEs", "tab:green"),
                                   ("reference", t["reference"]["label"], "tab:gray")):
             c = t[key]
             x, r = np.array(c["steps"]) / 1e3, np.array(c["returns"])
@@ -75,14 +90,17 @@ def plot(s: dict, png: Path) -> None:
         ax.errorbar([100], [m], yerr=[sd], fmt="o", color="black", capsize=4, label="DrQ published, 100K")
         ax.set(title=f"{task} (clean background)", xlabel="env steps (K)", ylabel="eval return", xlim=(0, 105))
         ax.legend(fontsize=7, loc="upper left")
-    fig.suptitle("Issue 78 learning checks, cut by the GPU budget (H100, 2026-12-23)", fontsize=10)
+    fig.suptitle(f"Issue 78 learning checks, cut by the GPU budget ({s['card']}, {s['date']})", fontsize=10)
     fig.tight_layout()
     fig.savefig(png, dpi=120)
 
 
 def main() -> None:
-    s = summarize()
-    stem = RES / "learning" / "baselines_slac_pses"
+    for name, rec in SESSIONS.items():
+        write(summarize(rec), RES / "learning" / name)
+
+
+def write(s: dict, stem: Path) -> None:
     stem.with_suffix(".json").write_text(json.dumps(s, indent=1) + "\n")
     plot(s, stem.with_suffix(".png"))
     for task, t in s["tasks"].items():
