@@ -152,16 +152,19 @@ def pytest_sessionfinish(session):
 # CI's included, with or without the compile cache, at the default optimisation level and at level 0).
 # pytest-xdist's group / file schedulers (--dist loadgroup) already run the crashed test's unfinished group again
 # on the replacement worker, and that run reports the test's own result; the crash itself is reported as a rerun,
-# not a failure, once per test. A second crash of the same test stays a failure, and so does every Python error.
-CRASH_RERUNS: dict = {}
+# not a failure, up to MAX_CRASH_RERUNS times per test (test_slac's one-update test crashed compiling in two of the
+# last four clean-clone runs, its rerun passing each time: one rerun left a ~1-in-10 chance of a repeat). A further
+# crash of the same test stays a failure, and so does every Python error.
+MAX_CRASH_RERUNS = 2
+CRASH_RERUNS: dict = {}  # nodeid -> the crash reports' texts, one per rerun
 
 
 def pytest_handlecrashitem(crashitem, report, sched):
     """xdist's hook, on the controller, when a worker died in `crashitem` (`report`: its failed report)."""
     from xdist.scheduler.loadscope import LoadScopeScheduling  # LoadGroupScheduling is one
 
-    if isinstance(sched, LoadScopeScheduling) and crashitem not in CRASH_RERUNS:
-        CRASH_RERUNS[crashitem] = str(report.longrepr)
+    if isinstance(sched, LoadScopeScheduling) and len(CRASH_RERUNS.get(crashitem, ())) < MAX_CRASH_RERUNS:
+        CRASH_RERUNS.setdefault(crashitem, []).append(str(report.longrepr))
         report.outcome = "rerun"
 
 
@@ -172,5 +175,7 @@ def pytest_report_teststatus(report):
 
 
 def pytest_terminal_summary(terminalreporter):
-    for nodeid, why in CRASH_RERUNS.items():
-        terminalreporter.write_line(f"RERUN {nodeid}: {why}; its group ran again on a fresh worker (tests/conftest.py)")
+    for nodeid, whys in CRASH_RERUNS.items():
+        for why in whys:
+            terminalreporter.write_line(f"RERUN {nodeid}: {why}; its group ran again on a fresh worker "
+                                        "(tests/conftest.py)")
