@@ -464,14 +464,23 @@ def _update(state: TrainState, batch: Batch, schedule_step=None, due=None, pse=N
     return state.replace(step=state.step + 1, rng=rng), metrics
 
 
-update = jax.jit(_update, donate_argnums=0, static_argnames="due")
-update.__doc__ = """update(state, batch, schedule_step=None, due=None, pse=None) -> (state, metrics). ONE jitted
-SAC+AMBS step (`pse`: drq_pses's trajectory pairs, a pses.PSEData).
+jitted_update = jax.jit(_update, donate_argnums=0, static_argnames="due")
+"""The jitted `_update`, called by `update` always with one signature (its `_cache_size()` counts the programs)."""
 
-`state` is donated. `schedule_step` (optional int) is the counter the every-2nd actor/target schedule reads
-(default: state.step); the training loop passes the agent step, as the released code does (its 1,000
-catch-up updates at step 1,000 all update actor and targets). `due` (static): how that schedule is compiled
-(SCHEDULES; `due_for(cfg, schedule, step)` gives it for a schedule name)."""
+
+def update(state: TrainState, batch: Batch, schedule_step=None, due=None, pse=None):
+    """update(state, batch, schedule_step=None, due=None, pse=None) -> (state, metrics). ONE jitted SAC+AMBS step
+    (`pse`: drq_pses's trajectory pairs, a pses.PSEData).
+
+    `state` is donated. `schedule_step` (optional int) is the counter the every-2nd actor/target schedule reads
+    (default: state.step); the training loop passes the agent step, as the released code does (its 1,000
+    catch-up updates at step 1,000 all update actor and targets). `due` (static): how that schedule is compiled
+    (SCHEDULES; `due_for(cfg, schedule, step)` gives it for a schedule name).
+
+    Every call reaches `jitted_update` spelled the same way: jax.jit keys its cache on which arguments a call
+    names, so `update(s, b, 1)` and `update(s, b, 1, due=None)` compiled the same program twice (~14 s each on a
+    2-core CPU)."""
+    return jitted_update(state, batch, schedule_step, due=due, pse=pse)
 
 
 def update_many(state: TrainState, batches: Batch, schedule_steps=None):

@@ -130,6 +130,19 @@ def test_schedule_step_controls_actor_and_targets():
     assert leaves_equal(after.actor, before.actor) and leaves_equal(after.target_critic, before.target_critic)
 
 
+def test_update_compiles_once_however_the_call_names_its_arguments(tiny_cfg):
+    """update(s, b, 1), update(s, b, 1, due=None) and update(s, b, schedule_step=1, due=None, pse=None) are one
+    program: jax.jit keys its cache on the keywords a call names, and the second spelling used to compile the same
+    program again. The states are all outputs of an update (committed arrays), so only the spelling differs."""
+    s = learner.create(tiny_cfg, (84, 84, 9), 6, jax.random.PRNGKey(0))
+    s, _ = learner.update(s, synthetic_batch(8, seed=0), 1)
+    n = learner.jitted_update._cache_size()
+    s, _ = learner.update(s, synthetic_batch(8, seed=1), 1, due=None)
+    s, _ = learner.update(s, synthetic_batch(8, seed=2), schedule_step=1, due=None, pse=None)
+    assert learner.jitted_update._cache_size() == n
+    assert int(s.step) == 3
+
+
 @pytest.mark.parametrize("form", ["official", "paper"])
 def test_twenty_updates_compile_once_finite_and_deterministic(form):
     cfg = tiny_config(loss_form=form)
@@ -144,11 +157,11 @@ def test_twenty_updates_compile_once_finite_and_deterministic(form):
             ms.append(m)
         return s, host(ms), start
 
-    n_before = learner.update._cache_size()
+    n_before = learner.jitted_update._cache_size()
     s_a, ms_a, start = run()
-    assert learner.update._cache_size() - n_before <= 1  # one compilation for 20 calls
+    assert learner.jitted_update._cache_size() - n_before <= 1  # one compilation for 20 calls
     s_b, ms_b, _ = run()
-    assert learner.update._cache_size() - n_before <= 1
+    assert learner.jitted_update._cache_size() - n_before <= 1
     assert int(s_a.step) == 20
     expected = {"critic_loss", "actor_loss", "alpha_loss", "representation_loss", "model_loss", "alpha", "c",
                 "phi_r_norm", "phi_d_norm", "q1", "q2", "batch_reward", "entropy"}
