@@ -171,6 +171,19 @@ def test_one_update_changes_every_part_and_stays_finite(tiny):
                                                      - float(m["kl_z1"])), rel=1e-4)
 
 
+def test_update_compiles_once_however_the_call_names_its_arguments(tiny):
+    """slac.update(s, w, 1), slac.update(s, w, 1, due=None) and slac.update(s, w, schedule_step=1, due=None,
+    pse=None) are one program (jax.jit keys its cache on the keywords a call names; as tests/test_learner.py for
+    AMBS). The states are all outputs of an update, so only the spelling differs."""
+    _, s = tiny
+    s, _ = slac.update(jax.tree_util.tree_map(jnp.copy, s), windows(seed=0), 1)
+    n = slac.jitted_update._cache_size()
+    s, _ = slac.update(s, windows(seed=1), 1, due=None)
+    s, _ = slac.update(s, windows(seed=2), schedule_step=1, due=None, pse=None)
+    assert slac.jitted_update._cache_size() == n
+    assert int(s.step) == 3
+
+
 def test_pretrain_updates_train_the_model_alone_then_everything(tiny):
     """--slac-pretrain-updates 2: updates 0 and 1 move the latent model only (critic, actor, alpha, target exactly
     as they were; their metrics 0, model_pretraining 1); update 2 trains everything. Without it the default

@@ -274,8 +274,14 @@ def _update(state: TrainState, batch: Sequences, schedule_step=None, due=None, p
     return state.replace(step=state.step + 1, rng=rng), metrics
 
 
-update = jax.jit(_update, donate_argnums=0, static_argnames="due")
-update.__doc__ = "update(state, batch: Sequences) -> (state, metrics): ONE jitted SLAC step (state donated)."
+jitted_update = jax.jit(_update, donate_argnums=0, static_argnames="due")
+"""The jitted `_update`, called by `update` always with one signature (as ambs_jax.learner's)."""
+
+
+def update(state: TrainState, batch: Sequences, schedule_step=None, due=None, pse=None):
+    """update(state, batch: Sequences) -> (state, metrics): ONE jitted SLAC step (state donated). Every call
+    reaches `jitted_update` spelled the same way, so naming an argument does not compile the program again."""
+    return jitted_update(state, batch, schedule_step, due=due, pse=pse)
 
 
 def due_for(cfg: LearnerConfig, schedule: str, schedule_step: int):
