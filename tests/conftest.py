@@ -148,13 +148,13 @@ def pytest_sessionfinish(session):
 
 # A worker killed by a native crash. XLA's CPU compiler, on this suite's two workers, now and then kills one with a
 # segfault or an abort inside its own code (jax 0.10.2: seen in backend_compile_and_load and in
-# executable.serialize, each time in a test that passed when run again; four of the last six clean-clone runs,
-# CI's included, with or without the compile cache, at the default optimisation level and at level 0).
+# executable.serialize, each time in a test that passed when run again; in about half the clean-clone runs, CI's
+# included, with or without the compile cache, at the default optimisation level and at level 0).
 # pytest-xdist's group / file schedulers (--dist loadgroup) already run the crashed test's unfinished group again
 # on the replacement worker, and that run reports the test's own result; the crash itself is reported as a rerun,
-# not a failure, up to MAX_CRASH_RERUNS times per test (test_slac's one-update test crashed compiling in two of the
-# last four clean-clone runs, its rerun passing each time: one rerun left a ~1-in-10 chance of a repeat). A further
-# crash of the same test stays a failure, and so does every Python error.
+# not a failure, up to MAX_CRASH_RERUNS times per test (two: one test, test_slac's one-update test, crashed in two
+# runs, its rerun passing each time). A further crash of the same test stays a failure, and so does every Python
+# error.
 MAX_CRASH_RERUNS = 2
 CRASH_RERUNS: dict = {}  # nodeid -> the crash reports' texts, one per rerun
 

@@ -30,9 +30,9 @@ def main() -> None:
         r = d["records"][0]
         key = (d["config"]["precision"], d["config"]["conv_impl"])
         rows[key] = {"ms_per_update": r["ms_per_update"], "compile_s": r["compile_s"], "source": f.name}
-        card, date = d["device_kind"], d["date"][:10]
+        card, date, jax_version = d["device_kind"], d["date"][:10], d["versions"]["jax"]
     rows.update(PRINTED)
-    out = {"card": card, "date": date, "jax": "0.11.2", "batch_size": 128, "schedule": "host",
+    out = {"card": card, "date": date, "jax": jax_version, "batch_size": 128, "schedule": "host",
            "command": "bash results/scripts/gpu/gpu_conv_impl.sh \"xla pallas_first pallas\" bfloat16 128; "
                       "bash results/scripts/gpu/gpu_conv_impl.sh \"xla pallas_first\" float32 128",
            "timing": "experiments.benchmark: median of 5 windows of 20 updates after 3 warmup calls",
