@@ -1,4 +1,6 @@
 import os
+import subprocess
+import sys
 import tempfile
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -11,8 +13,17 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # JAX_ENABLE_COMPILATION_CACHE=false keeps it unused.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "ambs_jax_test_xla_cache"))
 os.environ.setdefault("JAX_ENABLE_COMPILATION_CACHE", "false")
-# XLA's default CPU optimisation level. Level 0 compiles ~2x faster (the tiny-config update: 4.2 against 9.5 s), but
-# in two full runs, one of them without the cache, a worker aborted inside XLA compiling update_many there.
+# XLA's CPU backend at optimisation level 1 (LLVM's -O1; the default is 2): nearly all of the suite's time is XLA
+# compiling small programs, and level 1 compiles the tiny-config update in 6.9 against 11.2 s, running it as fast;
+# a clean-clone run of the whole suite took 1,462 against 1,834-1,943 s. Level 0 saved no more (1,467 s) and aborted
+# a worker inside XLA compiling update_many. Level 1 rounds a few results differently (1 ulp), so a test whose claim
+# is bit-equality of two compiled programs at the level users run is marked `xla_default_level`: it runs in a
+# subprocess at XLA's default level (pytest_pyfunc_call below).
+DEFAULT_LEVEL_VAR = "AMBS_TEST_XLA_DEFAULT_LEVEL"
+LEVEL_FLAG = "--xla_backend_optimization_level"
+TEST_LEVEL = f"{LEVEL_FLAG}=1"
+if os.environ.get(DEFAULT_LEVEL_VAR) != "1" and LEVEL_FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_LEVEL}".strip()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -179,3 +190,20 @@ def pytest_terminal_summary(terminalreporter):
         for why in whys:
             terminalreporter.write_line(f"RERUN {nodeid}: {why}; its group ran again on a fresh worker "
                                         "(tests/conftest.py)")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_pyfunc_call(pyfuncitem):
+    """A test marked `xla_default_level` runs in a fresh `python -m pytest` of that one test, with this file's
+    level-1 flag left out of XLA_FLAGS (see the top); its output is shown if it fails. Inside that subprocess
+    (DEFAULT_LEVEL_VAR set) the test runs as any other."""
+    if pyfuncitem.get_closest_marker("xla_default_level") is None or os.environ.get(DEFAULT_LEVEL_VAR) == "1":
+        return None
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f != TEST_LEVEL)
+    env = dict(os.environ, XLA_FLAGS=flags, **{DEFAULT_LEVEL_VAR: "1"})
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider",
+                        pyfuncitem.nodeid], cwd=pyfuncitem.config.rootpath, env=env, capture_output=True, text=True)
+    if p.returncode != 0:
+        pytest.fail(f"{pyfuncitem.nodeid} at XLA's default optimisation level (a subprocess, rc {p.returncode}):\n"
+                    f"{p.stdout[-6000:]}{p.stderr[-2000:]}", pytrace=False)
+    return True

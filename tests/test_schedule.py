@@ -73,6 +73,7 @@ def test_bad_schedule_names_the_flag():
                         due="sometimes")
 
 
+@pytest.mark.xla_default_level  # bit-equal at the level users run; 1 ulp apart at the suite's level 1
 def test_a_training_run_under_the_host_schedule_equals_the_cond_one(tmp_path):
     """The loop picks the variant by the agent step (catch-up updates included, all at one step): its logs and
     final parameters equal the cond schedule's."""
