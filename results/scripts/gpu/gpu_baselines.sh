@@ -7,7 +7,8 @@
 #   bash results/scripts/gpu/gpu_baselines.sh wait WAIT_S                                             wait, snapshot
 #   bash results/scripts/gpu/gpu_baselines.sh stop                                                    SIGINT, then kill
 #   bash results/scripts/gpu/gpu_baselines.sh dry [TASK...]                                           the commands only
-# SLAC_EXTRA adds flags to the SLAC runs (e.g. "--catchup-updates 20000 --slac-pretrain-updates 20000").
+# BASELINES picks the chains (default "slac drq_pses"); SLAC_EXTRA adds flags to the SLAC runs (e.g.
+# "--catchup-updates 20000 --slac-pretrain-updates 20000").
 # Stop runs with `stop`, never an inline `pkill -f "experiments.run --task"`: that pattern is in the device
 # call's own command line, so it kills the call's shell (session 66, as in session 62).
 set -u
@@ -24,8 +25,10 @@ export -f run
 chains() {  # the commands, one detached chain a line
   local steps=$1 seeds=$2 psteps=$3; shift 3
   for t in "$@"; do
-    echo "run $t ${t}-slac $steps --agent slac --batch-size 256 --seeds $seeds ${SLAC_EXTRA:-}"  # SLAC's batch (docs/SLAC.md)
-    echo "run $t ${t}-drq_policy $psteps --agent drq && run $t ${t}-drq_pses $steps --agent drq_pses --seeds $seeds --pses-policy $DIAG_ROOT/${t}-drq_policy"
+    case " ${BASELINES:-slac drq_pses} " in *" slac "*)  # SLAC's batch (docs/SLAC.md)
+      echo "run $t ${t}-slac $steps --agent slac --batch-size 256 --seeds $seeds ${SLAC_EXTRA:-}";; esac
+    case " ${BASELINES:-slac drq_pses} " in *" drq_pses "*)
+      echo "run $t ${t}-drq_policy $psteps --agent drq && run $t ${t}-drq_pses $steps --agent drq_pses --seeds $seeds --pses-policy $DIAG_ROOT/${t}-drq_policy";; esac
   done
 }
 cmd=$1; shift
