@@ -14,9 +14,9 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "ambs_jax_test_xla_cache"))
 os.environ.setdefault("JAX_ENABLE_COMPILATION_CACHE", "false")
 # XLA's CPU backend at optimisation level 1 (LLVM's -O1; the default is 2): nearly all of the suite's time is XLA
-# compiling small programs, and level 1 compiles the tiny-config update in 6.9 against 11.2 s, running it as fast;
-# a clean-clone run of the whole suite took 1,462 against 1,834-1,943 s. Level 0 saved no more (1,467 s) and aborted
-# a worker inside XLA compiling update_many. Level 1 rounds a few results differently (1 ulp), so a test whose claim
+# compiling small programs, and level 1 compiles the tiny-config update in 6.9 against 11.2 s, running it as fast
+# (whole clean-clone runs: results/LOG.md, session 69). Level 0 saved no more at suite level and aborted a worker
+# inside XLA compiling update_many. Level 1 rounds a few results differently (1 ulp), so a test whose claim
 # is bit-equality of two compiled programs at the level users run is marked `xla_default_level`: it runs in a
 # subprocess at XLA's default level (pytest_pyfunc_call below).
 DEFAULT_LEVEL_VAR = "AMBS_TEST_XLA_DEFAULT_LEVEL"
@@ -194,12 +194,12 @@ def pytest_terminal_summary(terminalreporter):
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_pyfunc_call(pyfuncitem):
-    """A test marked `xla_default_level` runs in a fresh `python -m pytest` of that one test, with this file's
-    level-1 flag left out of XLA_FLAGS (see the top); its output is shown if it fails. Inside that subprocess
-    (DEFAULT_LEVEL_VAR set) the test runs as any other."""
+    """A test marked `xla_default_level` runs in a fresh `python -m pytest` of that one test, with every
+    optimisation-level flag left out of XLA_FLAGS (this file's level 1 or a caller's); its output is shown if it
+    fails. Inside that subprocess (DEFAULT_LEVEL_VAR set) the test runs as any other."""
     if pyfuncitem.get_closest_marker("xla_default_level") is None or os.environ.get(DEFAULT_LEVEL_VAR) == "1":
         return None
-    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f != TEST_LEVEL)
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(LEVEL_FLAG))
     env = dict(os.environ, XLA_FLAGS=flags, **{DEFAULT_LEVEL_VAR: "1"})
     p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider",
                         pyfuncitem.nodeid], cwd=pyfuncitem.config.rootpath, env=env, capture_output=True, text=True)
