@@ -23,11 +23,11 @@ run() {
 }
 export -f run
 chains() {  # the commands, one detached chain a line
-  local steps=$1 seeds=$2 psteps=$3; shift 3
+  local steps=$1 seeds=$2 psteps=$3 which=" ${BASELINES:-slac drq_pses} "; shift 3
   for t in "$@"; do
-    case " ${BASELINES:-slac drq_pses} " in *" slac "*)  # SLAC's batch (docs/SLAC.md)
+    case $which in *" slac "*)  # SLAC's batch (docs/SLAC.md)
       echo "run $t ${t}-slac $steps --agent slac --batch-size 256 --seeds $seeds ${SLAC_EXTRA:-}";; esac
-    case " ${BASELINES:-slac drq_pses} " in *" drq_pses "*)
+    case $which in *" drq_pses "*)
       echo "run $t ${t}-drq_policy $psteps --agent drq && run $t ${t}-drq_pses $steps --agent drq_pses --seeds $seeds --pses-policy $DIAG_ROOT/${t}-drq_policy";; esac
   done
 }
