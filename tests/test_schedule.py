@@ -73,10 +73,23 @@ def test_bad_schedule_names_the_flag():
                         due="sometimes")
 
 
-@pytest.mark.xla_default_level  # bit-equal at the level users run; 1 ulp apart at the suite's level 1
+def _assert_equal_but_rounding(a, b):
+    """Equal leaves, up to XLA's rounding at the suite's optimisation level 1: the two programs of a schedule are
+    bit-equal at the default level but round a handful of elements 1 ulp apart at level 1 (one of 8.9 million after
+    the run below), which Adam can carry forward over later updates. A wrong schedule moves every parameter."""
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    unequal = total = 0
+    for x, y in zip(la, lb):
+        x, y = np.asarray(x), np.asarray(y)
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-6)
+        unequal, total = unequal + int(np.sum(x != y)), total + x.size
+    assert unequal <= 1e-5 * total, (unequal, total)
+
+
 def test_a_training_run_under_the_host_schedule_equals_the_cond_one(tmp_path):
     """The loop picks the variant by the agent step (catch-up updates included, all at one step): its logs and
-    final parameters equal the cond schedule's."""
+    final parameters equal the cond schedule's (to level 1's rounding: see _assert_equal_but_rounding)."""
     base = dict(task="synthetic", seed=0, env_steps=120, seed_steps=20, catchup_updates=5, batch_size=8,
                 eval_every=0, eval_episodes=1, checkpoint_every=0, log_dir=str(tmp_path), episode_agent_steps=20,
                 capacity=60, video=False, learner=tiny_config())
@@ -88,10 +101,10 @@ def test_a_training_run_under_the_host_schedule_equals_the_cond_one(tmp_path):
     logs = {k: read_csv(d / "train.csv") for k, d in dirs.items()}
     assert set(logs["cond"]) == set(logs["host"]) and len(logs["cond"]["episode"]) == 3
     for col in set(logs["cond"]) - drop:
-        np.testing.assert_array_equal(logs["cond"][col], logs["host"][col], err_msg=col)
+        np.testing.assert_allclose(logs["cond"][col], logs["host"][col], rtol=1e-6, err_msg=col)
     finals = {k: restore_latest(d, state_template(tiny_config()))[1] for k, d in dirs.items()}
     assert int(finals["host"].step) == sum(logs["host"]["n_updates"]) > 5  # the catch-up's 5, then one a step
-    _assert_bit_equal(finals["cond"], finals["host"])
+    _assert_equal_but_rounding(finals["cond"], finals["host"])
 
 
 def test_flat_optimizers_are_the_per_array_ones_to_float32_rounding():
