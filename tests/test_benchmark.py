@@ -16,7 +16,7 @@ def test_benchmark_quick(tmp_path):
     out, png = tmp_path / "b.json", tmp_path / "b.png"
     rc = benchmark.main(["--quick", "--tiny-net", "--fused", "1,2", "--iters", "2", "--windows", "2",
                          "--warmup", "1", "--replay-capacity", "100", "--replay-iters", "5", "--breakdown",
-                         "--seeds", "2", "--seed-strategies", "unroll", "--schedules", "host,cond",
+                         "--seeds", "2", "--seed-strategies", "unroll", "--schedules", "cond,host",
                          "--out", str(out), "--plot", str(png)])
     assert rc == 0
     r = json.loads(out.read_text())
@@ -31,8 +31,8 @@ def test_benchmark_quick(tmp_path):
     assert r["config"]["agent"] == "ambs" and r["config"]["precision"] == "float32"
     # K = 1 under each schedule (host: the two compiled variants called in turn), then K = 2 (a scan: cond)
     assert [(x["batch_size"], x["fused_k"], x["schedule"], x["programs"]) for x in r["records"]] == [
-        (8, 1, "host", 2), (8, 1, "cond", 1), (8, 2, "cond", 1)]
-    assert r["config"]["schedules"] == ["host", "cond"] and "xla_flags" in r["config"]
+        (8, 1, "cond", 1), (8, 1, "host", 2), (8, 2, "cond", 1)]
+    assert r["config"]["schedules"] == ["cond", "host"] and "xla_flags" in r["config"]
     for rec in r["records"]:
         for f in ("compile_s", "ms_per_update", "updates_per_s", "ms_per_call", "flops_per_update", "tflops_per_s"):
             assert _pos(rec[f]), (f, rec[f])
@@ -49,8 +49,9 @@ def test_benchmark_quick(tmp_path):
     ref = r["reference"]
     assert math.isclose(ref["ms_per_update"], 1000 / 18.5, rel_tol=1e-3) and ref["speedup_b128_k1"] is None
     assert png.exists() and png.stat().st_size > 1000
-    # two seeds in one call (unrolled): twice one update's work
-    assert [(x["n_seeds"], x["strategy"], x["schedule"]) for x in r["seed_records"]] == [(2, "unroll", "host")]
+    # two seeds in one call (unrolled), under the first schedule (cond: one program, not host's two): twice one
+    # update's work
+    assert [(x["n_seeds"], x["strategy"], x["schedule"]) for x in r["seed_records"]] == [(2, "unroll", "cond")]
     for rec in r["seed_records"]:
         assert rec["metrics_finite"] and _pos(rec["ms_per_call"]) and _pos(rec["model_tflops_per_s"])
         assert math.isclose(rec["model_flops_per_call"], 2 * r["records"][0]["model_flops_per_update"], rel_tol=1e-9)
