@@ -2,7 +2,8 @@
 own runs of the same task and settings and DrQ's published 100K figures. One record per session's runs:
 session 66 (H100; both tasks, both agents, no SLAC pre-training) -> results/learning/baselines_slac_pses.{png,json};
 session 68 (H200; cartpole_swingup, SLAC with 20,000 model pre-training updates) ->
-results/learning/baselines_slac_pses_s68.{png,json}.
+results/learning/baselines_slac_pses_s68.{png,json}; session 70 (H200; cartpole_swingup, DrQ + PSEs alone, to 100K)
+-> results/learning/baselines_pses_s70.{png,json}.
 
     python results/scripts/analysis/summarize_baselines.py
 """
@@ -32,7 +33,13 @@ SESSIONS = {
         command='SLAC_EXTRA="--catchup-updates 20000 --slac-pretrain-updates 20000" bash '
                 "results/scripts/gpu/gpu_baselines.sh start 100000 3 30000 260 cartpole_swingup, then "
                 "gpu_baselines.sh wait 515, gpu_baselines.sh stop (cut: the session's device budget)"),
+    "baselines_pses_s70": dict(
+        raw=RES / "raw" / "h200_20261224_s70_baselines", card="NVIDIA H200", date="2026-12-24",
+        tasks=("cartpole_swingup",), agents=("drq_pses",), cut=False, slac=None,
+        command="BASELINES=drq_pses bash results/scripts/gpu/gpu_baselines.sh start 100000 3 30000 520 "
+                "cartpole_swingup, then gpu_baselines.sh wait 230, gpu_baselines.sh stop (all runs had ended)"),
 }
+AGENTS = ("slac", "drq_pses")  # a session's default
 DRQ_PUBLISHED_100K = {"cartpole_swingup": (759, 92), "cheetah_run": (344, 67)}  # Yarats et al. 2021, Table 1
 # this project's earlier runs, same settings (the AMBS paper's optimiser, batch 128), for the same env steps
 REFERENCES = {
@@ -56,10 +63,11 @@ def seeds_curve(run: Path) -> dict:
 def summarize(rec: dict) -> dict:
     raw = rec["raw"]
     out = {"raw": str(raw.relative_to(RES.parent)), "card": rec["card"], "date": rec["date"],
-           "command": rec["command"], "slac_label": rec["slac"], "tasks": {}}
+           "command": rec["command"], "slac_label": rec["slac"], "agents": list(rec.get("agents", AGENTS)),
+           "cut": rec.get("cut", True), "tasks": {}}
     for task in rec["tasks"]:
         t = {}
-        for agent in ("slac", "drq_pses"):
+        for agent in out["agents"]:
             c = seeds_curve(raw / f"{task}-{agent}")
             last = c["returns"][-1]
             t[agent] = {**c, "last_step": c["steps"][-1], "last_mean": float(np.mean(last)),
@@ -76,8 +84,9 @@ def plot(s: dict, png: Path) -> None:
     n = len(s["tasks"])
     fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 4.2), squeeze=False)
     for ax, (task, t) in zip(axes[0], s["tasks"].items()):
-        for key, label, color in (("slac", s["slac_label"], "tab:purple"), ("drq_pses", "DrQ + PSEs", "tab:green"),
-                                  ("reference", t["reference"]["label"], "tab:gray")):
+        lines = [x for x in (("slac", s["slac_label"], "tab:purple"), ("drq_pses", "DrQ + PSEs", "tab:green"))
+                 if x[0] in s["agents"]] + [("reference", t["reference"]["label"], "tab:gray")]
+        for key, label, color in lines:
             c = t[key]
             x, r = np.array(c["steps"]) / 1e3, np.array(c["returns"])
             n = c["n_seeds"]
@@ -90,7 +99,8 @@ def plot(s: dict, png: Path) -> None:
         ax.errorbar([100], [m], yerr=[sd], fmt="o", color="black", capsize=4, label="DrQ published, 100K")
         ax.set(title=f"{task} (clean background)", xlabel="env steps (K)", ylabel="eval return", xlim=(0, 105))
         ax.legend(fontsize=7, loc="upper left")
-    fig.suptitle(f"Issue 78 learning checks, cut by the GPU budget ({s['card']}, {s['date']})", fontsize=10)
+    cut = ", cut by the GPU budget" if s["cut"] else ""
+    fig.suptitle(f"Issue 78 learning checks{cut} ({s['card']}, {s['date']})", fontsize=10)
     fig.tight_layout()
     fig.savefig(png, dpi=120)
 
@@ -104,7 +114,7 @@ def write(s: dict, stem: Path) -> None:
     stem.with_suffix(".json").write_text(json.dumps(s, indent=1) + "\n")
     plot(s, stem.with_suffix(".png"))
     for task, t in s["tasks"].items():
-        for agent in ("slac", "drq_pses"):
+        for agent in s["agents"]:
             a = t[agent]
             print(f"{task:17s} {agent:9s} {a['last_step']:>6,} env steps: {a['last_mean']:6.1f} ± {a['last_std']:5.1f} "
                   f"({', '.join(f'{v:.1f}' for v in a['returns'][-1])})")
