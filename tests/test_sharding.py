@@ -46,8 +46,10 @@ COLLECTIVES = re.compile(r"\b(all-reduce|all-gather|reduce-scatter|all-to-all|co
 
 def test_seeds_sharded_over_two_devices_match_one_device(tmp_path):
     hlo = tmp_path / "hlo"
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2 "
-               f"--xla_dump_to={hlo} --xla_dump_hlo_as_text")
+    # the suite's XLA_FLAGS (tests/conftest.py: optimisation level 1) plus two devices and the HLO dump
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2 --xla_dump_to={hlo} " \
+            "--xla_dump_hlo_as_text"
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip())
     root = Path(__file__).resolve().parents[1]
     p = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)], env=env, cwd=root, capture_output=True,
                        text=True, timeout=900)
