@@ -5,13 +5,13 @@
 # mjx set-up (two calls: scripts/gpu/pack_site.sh). usage: bash results/scripts/gpu/gpu_e2e.sh SEEDS LIMIT_S_PER_RUN "mjx dmc"
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
-nvidia-smi --query-gpu=name --format=csv,noheader; date -u
 seeds=${1:-10}; lim=${2:-330}
 # several seeds' programs compile for minutes before the loop starts: 5 seeds were cut while compiling at 140 s
 # (session 4) and 190 s (session 70), with nothing measured; refuse such a limit instead of spending the device on it
 if [ "$seeds" -gt 1 ] && [ "$lim" -lt 300 ]; then
   echo "gpu_e2e.sh: $seeds seeds need LIMIT_S_PER_RUN >= 300 (got $lim): they compile before the loop" >&2; exit 2
 fi
+nvidia-smi --query-gpu=name --format=csv,noheader; date -u
 mkdir -p /tmp/runs
 for b in ${3:-mjx dmc}; do
   name=e2e${seeds}_$b
