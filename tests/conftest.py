@@ -1,6 +1,4 @@
 import os
-import subprocess
-import sys
 import tempfile
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -15,14 +13,13 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettemp
 os.environ.setdefault("JAX_ENABLE_COMPILATION_CACHE", "false")
 # XLA's CPU backend at optimisation level 1 (LLVM's -O1; the default is 2): nearly all of the suite's time is XLA
 # compiling small programs, and level 1 compiles the tiny-config update in 6.9 against 11.2 s, running it as fast
-# (whole clean-clone runs: results/LOG.md, session 69). Level 0 saved no more at suite level and aborted a worker
-# inside XLA compiling update_many. Level 1 rounds a few results differently (1 ulp), so a test whose claim
-# is bit-equality of two compiled programs at the level users run is marked `xla_default_level`: it runs in a
-# subprocess at XLA's default level (pytest_pyfunc_call below).
-DEFAULT_LEVEL_VAR = "AMBS_TEST_XLA_DEFAULT_LEVEL"
+# (whole clean-clone runs: results/LOG.md, sessions 69-70). Level 0 saved no more at suite level and aborted a worker
+# inside XLA compiling update_many. Level 1 rounds a few results differently (1 ulp), which a bit-equality claim
+# between two compiled programs must allow for (tests/test_schedule.py's host-vs-cond training run). A level the
+# caller set in XLA_FLAGS is kept.
 LEVEL_FLAG = "--xla_backend_optimization_level"
 TEST_LEVEL = f"{LEVEL_FLAG}=1"
-if os.environ.get(DEFAULT_LEVEL_VAR) != "1" and LEVEL_FLAG not in os.environ.get("XLA_FLAGS", ""):
+if LEVEL_FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_LEVEL}".strip()
 
 import jax  # noqa: E402
@@ -191,19 +188,3 @@ def pytest_terminal_summary(terminalreporter):
             terminalreporter.write_line(f"RERUN {nodeid}: {why}; its group ran again on a fresh worker "
                                         "(tests/conftest.py)")
 
-
-@pytest.hookimpl(tryfirst=True)
-def pytest_pyfunc_call(pyfuncitem):
-    """A test marked `xla_default_level` runs in a fresh `python -m pytest` of that one test, with every
-    optimisation-level flag left out of XLA_FLAGS (this file's level 1 or a caller's); its output is shown if it
-    fails. Inside that subprocess (DEFAULT_LEVEL_VAR set) the test runs as any other."""
-    if pyfuncitem.get_closest_marker("xla_default_level") is None or os.environ.get(DEFAULT_LEVEL_VAR) == "1":
-        return None
-    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(LEVEL_FLAG))
-    env = dict(os.environ, XLA_FLAGS=flags, **{DEFAULT_LEVEL_VAR: "1"})
-    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider",
-                        pyfuncitem.nodeid], cwd=pyfuncitem.config.rootpath, env=env, capture_output=True, text=True)
-    if p.returncode != 0:
-        pytest.fail(f"{pyfuncitem.nodeid} at XLA's default optimisation level (a subprocess, rc {p.returncode}):\n"
-                    f"{p.stdout[-6000:]}{p.stderr[-2000:]}", pytrace=False)
-    return True
