@@ -150,11 +150,17 @@ def make_act_fns(placement):
     return per_seed(_explore, s, s, s, P()), per_seed(_explore_worlds, s, s, s, P()), per_seed(_act_eval, s, s)
 
 
+def _first_seed_update(states, batch, pse):
+    """Seed 0's update: what `metric_names` traces. A module-level function, not a lambda, so that JAX's trace
+    cache serves every later call with the same config and shapes (a resume, a second run in one process): the
+    trace of the whole update, ~1.3 s on a CPU, is paid once."""
+    return agents.of(states)._update(seed_slice(states, 0), batch, pse=pse)
+
+
 def metric_names(states, obs_shape, action_dim, batch_size=2, pse=None) -> list[str]:
     """The names of the metrics one update returns (the sums `train_step` keeps), sorted."""
-    mod = agents.of(states)
-    b = mod.example_batch(states.cfg, obs_shape, action_dim, batch_size)
-    _, m = jax.eval_shape(lambda s, b, p: mod._update(seed_slice(s, 0), b, pse=p), states, b, pse)
+    b = agents.of(states).example_batch(states.cfg, obs_shape, action_dim, batch_size)
+    _, m = jax.eval_shape(_first_seed_update, states, b, pse)
     return sorted(m)
 
 

@@ -288,3 +288,20 @@ def test_background_runs_train_and_evaluate_on_disjoint_clips():
             e.close()
     with pytest.raises(ValueError, match="synthetic"):
         env_pool.make_envs(RunConfig(task="synthetic", background="video"))
+
+
+def test_metric_names_traces_the_update_once_per_config(monkeypatch):
+    """Every session's start asks for the update's metric names (jax.eval_shape of the whole update): a resume or a
+    second run of the same config in one process gets them from JAX's trace cache instead of tracing it again."""
+    from ambs_jax import steps
+    from ambs_jax.placement import stack
+
+    cfg = tiny_config()
+    states = stack([learner.create(cfg, (84, 84, 9), 6, jax.random.PRNGKey(0))])
+    calls, real = [], steps.seed_slice
+    monkeypatch.setattr(steps, "seed_slice", lambda *a: calls.append(1) or real(*a))
+    first = steps.metric_names(states, (84, 84, 9), 6)  # traced here, or by an earlier test of this process
+    assert "critic_loss" in first, first
+    calls.clear()
+    again = stack([learner.create(cfg, (84, 84, 9), 6, jax.random.PRNGKey(1))])  # another seed's state, same shapes
+    assert steps.metric_names(again, (84, 84, 9), 6) == first and not calls
