@@ -6,10 +6,11 @@
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 seeds=${1:-10}; lim=${2:-330}
-# several seeds' programs compile for minutes before the loop starts: 5 seeds were cut while compiling at 140 s
-# (session 4) and 190 s (session 70), with nothing measured; refuse such a limit instead of spending the device on it
+# several seeds' update compiles for minutes in the first learning episode (the catch-up): 5 seeds were cut there at
+# 140 s (session 4) and 190 s (session 70), 10 seeds at 420 s (session 71), with no steady state measured; refuse
+# such a limit instead of spending the device on it
 if [ "$seeds" -gt 1 ] && [ "$lim" -lt 300 ]; then
-  echo "gpu_e2e.sh: $seeds seeds need LIMIT_S_PER_RUN >= 300 (got $lim): they compile before the loop" >&2; exit 2
+  echo "gpu_e2e.sh: $seeds seeds need LIMIT_S_PER_RUN >= 300 (got $lim): they compile their update first" >&2; exit 2
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader; date -u
 mkdir -p /tmp/runs
@@ -38,6 +39,6 @@ if p.exists():
           f"wall {t['wall_s']:.0f} s; {t['agent_steps']} agent steps, {s['episodes']} steady episodes"
           + (f"; {t['physics']} physics, Warp overflow (seed 0) {t['warp_overflow']}" if "physics" in t else ""))
 else:
-    print(f"[e2e] {sys.argv[2]}: no timing.json (cut by the limit before the training loop began)")
+    print(f"[e2e] {sys.argv[2]}: no timing.json (cut by the limit before the run could write it: compiling, or stopping at an episode end)")
 PY
 done
