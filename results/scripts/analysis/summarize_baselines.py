@@ -72,7 +72,8 @@ def summarize(rec: dict) -> dict:
             last = c["returns"][-1]
             t[agent] = {**c, "last_step": c["steps"][-1], "last_mean": float(np.mean(last)),
                         "last_std": float(np.std(last))}
-        t["drq_policy"] = eval_curve(raw / f"{task}-drq_policy")
+        if "drq_pses" in out["agents"]:  # the policy its pairs came from
+            t["drq_policy"] = eval_curve(raw / f"{task}-drq_policy")
         label, ref = REFERENCES[task]
         t["reference"] = {"label": label, **seeds_curve(ref)}
         t["drq_published_100k"] = DRQ_PUBLISHED_100K[task]
@@ -92,9 +93,10 @@ def plot(s: dict, png: Path) -> None:
             n = c["n_seeds"]
             ax.plot(x, r.mean(1), color=color, label=f"{label}, {n} seeds" if key != "reference" else label)
             ax.fill_between(x, r.mean(1) - r.std(1), r.mean(1) + r.std(1), color=color, alpha=0.2)
-        p = t["drq_policy"]
-        ax.plot(np.array(list(p)) / 1e3, list(p.values()), "--", color="tab:green", alpha=0.6,
-                label="DrQ policy for the pairs (1 seed)")
+        if "drq_policy" in t:
+            p = t["drq_policy"]
+            ax.plot(np.array(list(p)) / 1e3, list(p.values()), "--", color="tab:green", alpha=0.6,
+                    label="DrQ policy for the pairs (1 seed)")
         m, sd = t["drq_published_100k"]
         ax.errorbar([100], [m], yerr=[sd], fmt="o", color="black", capsize=4, label="DrQ published, 100K")
         ax.set(title=f"{task} (clean background)", xlabel="env steps (K)", ylabel="eval return", xlim=(0, 105))
