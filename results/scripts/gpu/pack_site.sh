@@ -21,13 +21,15 @@ fi
 python3 -m pip install -q --no-deps --no-index --no-compile --target "$tmp/site" --platform manylinux_2_28_x86_64 \
   --python-version 3.12 --only-binary=:all: .whl/*.whl "$wheel"
 # everything but warp first (tar writes in argument order), then warp; its examples and tests (11 MB) are not
-# needed to run
+# needed to run, nor is warp-clang.so (69 MB: the LLVM that compiles Warp's CPU kernels; Warp loads it only where
+# it exists, and the mjx backend runs Warp on the GPU): without it both parts fit a call beside the working tree
 base=$(cd "$tmp/site" && ls -A | grep -v '^warp')
-(cd "$tmp/site" && tar -cf - --exclude=warp/examples --exclude=warp/tests $base warp_lang-*.dist-info warp) \
-  | xz -T2 -9e > "$tmp/site.tar.xz"
+(cd "$tmp/site" && tar -cf - --exclude=warp/examples --exclude=warp/tests --exclude=warp/bin/warp-clang.so \
+  $base warp_lang-*.dist-info warp) | xz -T2 -9e > "$tmp/site.tar.xz"
 rm -rf .wx1 .wx2 && mkdir -p .wx1 .wx2
-head -c 58500000 "$tmp/site.tar.xz" > .wx1/part0
-tail -c +58500001 "$tmp/site.tar.xz" > .wx2/part1
+half=$(( ($(stat -c %s "$tmp/site.tar.xz") + 1) / 2 ))  # two equal parts: each call carries one beside the tree
+head -c "$half" "$tmp/site.tar.xz" > .wx1/part0
+tail -c +"$((half + 1))" "$tmp/site.tar.xz" > .wx2/part1
 # the first part must hold every non-warp file whole (device_site_base.sh unpacks only those)
 python3 results/scripts/gpu/site_parts.py check .wx1/part0
 ls -l .wx1 .wx2
