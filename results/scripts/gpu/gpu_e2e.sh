@@ -11,11 +11,9 @@ seeds=${1:-10}; lim=${2:-330}
 # such a limit instead of spending the device on it. One seed: ~37 s of start-up, then 79-88 s for the episode that
 # compiles the update and runs the catch-up (H200, sessions 70 and 73), then ~4.4 s a steady episode; at 130 s
 # (session 73) it stopped before its first steady episode, at 190 s (session 70) it ran all six
-if [ "$seeds" -gt 1 ] && [ "$lim" -lt 300 ]; then
-  echo "gpu_e2e.sh: $seeds seeds need LIMIT_S_PER_RUN >= 300 (got $lim): they compile their update first" >&2; exit 2
-fi
-if [ "$seeds" = 1 ] && [ "$lim" -lt 180 ]; then
-  echo "gpu_e2e.sh: one seed needs LIMIT_S_PER_RUN >= 180 (got $lim): start-up and the update's compile take ~125 s" >&2
+if [ "$seeds" -gt 1 ]; then min_lim=300; else min_lim=180; fi
+if [ "$lim" -lt "$min_lim" ]; then
+  echo "gpu_e2e.sh: $seeds seed(s) need LIMIT_S_PER_RUN >= $min_lim (got $lim): start-up and the update's compile come first" >&2
   exit 2
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader; date -u
