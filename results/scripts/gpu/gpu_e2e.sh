@@ -7,11 +7,11 @@ set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 seeds=${1:-10}; lim=${2:-330}
 # several seeds' update compiles for minutes in the first learning episode (the catch-up): 5 seeds were cut there at
-# 140 s (session 4) and 190 s (session 70), 10 seeds at 420 s (session 71), with no steady state measured; refuse
-# such a limit instead of spending the device on it. One seed: ~37 s of start-up, then 79-88 s for the episode that
-# compiles the update and runs the catch-up (H200, sessions 70 and 73), then ~4.4 s a steady episode; at 130 s
-# (session 73) it stopped before its first steady episode, at 190 s (session 70) it ran all six
-if [ "$seeds" -gt 1 ]; then min_lim=300; else min_lim=180; fi
+# 140 s (session 4) and 190 s (session 70), 10 seeds at 420 s on an H200 (session 71), with no steady state
+# measured; refuse such a limit instead of spending the device on it. Wall times that ran six steady episodes
+# (session 74, H100): 1 seed 53 s, 5 seeds 179 s, 10 seeds 390 s (its first learning episode 257 s), each plus ~10 s
+# of start-up; one seed on an H200 took 110 s (sessions 70 and 73: ~37 s start-up, 79-88 s for the compile episode)
+if [ "$seeds" -gt 5 ]; then min_lim=420; elif [ "$seeds" -gt 1 ]; then min_lim=300; else min_lim=180; fi
 if [ "$lim" -lt "$min_lim" ]; then
   echo "gpu_e2e.sh: $seeds seed(s) need LIMIT_S_PER_RUN >= $min_lim (got $lim): start-up and the update's compile come first" >&2
   exit 2
