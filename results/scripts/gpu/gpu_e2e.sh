@@ -3,6 +3,9 @@
 # worker processes), same card and call. 8,000 env steps each (one seed-phase episode, one with the catch-up
 # updates, then steady-state episodes, whose median frame rate timing.json reports). mjx needs the
 # mjx set-up (two calls: scripts/gpu/pack_site.sh). usage: bash results/scripts/gpu/gpu_e2e.sh SEEDS LIMIT_S_PER_RUN "mjx dmc"
+# E2E_TREE=.base runs the library of another tree instead (a before/after pair on one card: `git archive REV
+# ambs_jax experiments | (mkdir -p .base && tar -x -C .base)` here, then this script twice in one call); its runs
+# are named e2e<N>_<backend>_base
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 seeds=${1:-10}; lim=${2:-330}
@@ -19,12 +22,14 @@ fi
 nvidia-smi --query-gpu=name --format=csv,noheader; date -u
 mkdir -p /tmp/runs
 for b in ${3:-mjx dmc}; do
-  name=e2e${seeds}_$b
+  tree=${E2E_TREE:-.}; name=e2e${seeds}_$b$([ "$tree" = . ] || echo _base)
   # TERM at the limit (the run checkpoints and writes timing.json); KILL 15 s later if a compile still holds it,
   # so a call ends within LIMIT_S + ~50 s (those 15 s, then ~35 s for the site set-up and the tarball)
-  timeout -s TERM -k 15 "$lim" python -m experiments.run --task cheetah_run --seeds "$seeds" --env-backend $b \
+  # (python -m puts the tree it runs in first on sys.path: its ambs_jax, whatever PYTHONPATH holds)
+  (cd "$tree" && timeout -s TERM -k 15 "$lim" python -m experiments.run --task cheetah_run --seeds "$seeds" \
+    --env-backend $b \
     --env-steps 8000 --seed-steps 250 --eval-every 0 --eval-episodes 1 --checkpoint-every 0 --no-save-replay \
-    --no-video --log-dir /tmp/runs --run-name $name --no-progress 2>&1 | grep -v absl | tee /tmp/runs/$name.log \
+    --no-video --log-dir /tmp/runs --run-name $name --no-progress) 2>&1 | grep -v absl | tee /tmp/runs/$name.log \
     | tail -4
   # the pool warns once per kind of world when Warp dropped contacts (a one-world buffer did until session 58)
   echo "[e2e] $b: $(grep -ci overflow /tmp/runs/$name.log) console lines name an overflow"
