@@ -618,21 +618,14 @@ class _Loop:
 
     def act(self, step: int):
         """Agent step `step`'s actions: uniform noise in the seed phase, else the policy's (or a resumed
-        catch-up's). The policy's are left on the device, not waited for: the step's update is dispatched behind
-        them before the host waits (`host_actions`), so the device runs act and update back to back."""
+        catch-up's)."""
         run, s = self.run, self.s
         if step < self.learn_from:
             return np.stack([r.uniform(-1.0, 1.0, self.rand_shape).astype(np.float32) for r in s.np_rngs])
-        return run.act_fn(s.state, s.history, s.act_keys, step) if s.pending is None else s.pending.action
-
-    def host_actions(self, action):
-        """`action` where the env pool steps: a host pool's on the host, waited for (in sleeps only where a step
-        is slow, on a CPU: a signal is seen), an on-device pool's as it is. Waiting only after the update's
-        dispatch keeps the device from idling between act and update while the host fetches the actions."""
-        if self.run.pool.on_device or isinstance(action, np.ndarray):
-            return action
-        ep = self.s.episode
-        return np.asarray(wait_ready(action) if ep.t_learn > 0.2 * ep.steps else action)
+        action = run.act_fn(s.state, s.history, s.act_keys, step) if s.pending is None else s.pending.action
+        if not run.pool.on_device:  # waited for in sleeps only where a step is slow (CPU): a signal is seen
+            action = np.asarray(wait_ready(action) if s.episode.t_learn > 0.2 * s.episode.steps else action)
+        return action
 
     def learn(self, step: int, action, t0: float) -> bool:
         """Agent step `step`'s updates: the catch-up where learning begins, else `per_step` updates. False: a stop
@@ -656,7 +649,6 @@ class _Loop:
     def env_step(self, action, t0: float):
         """Step every seed's envs with `action` and insert the transitions into the replay -> the dones."""
         run, s, ep = self.run, self.s, self.s.episode
-        action = self.host_actions(action)  # the wait counts as the learner's (t1 - t0)
         if not s.alive.all():  # a diverged seed's NaN actions would upset its simulator
             action = self.masked(s.alive.reshape((run.n,) + (1,) * (action.ndim - 1)), action, 0.0).astype(np.float32)
         t1 = time.time()

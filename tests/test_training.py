@@ -5,7 +5,7 @@ import jax
 import numpy as np
 import pytest
 
-from ambs_jax import learner, rundir, steps, training
+from ambs_jax import learner, rundir, training
 from ambs_jax.checkpoint import Checkpointer
 from ambs_jax.config import RunConfig
 from ambs_jax.envs import pool as env_pool
@@ -94,43 +94,6 @@ def test_resume_is_exact(tmp_path, finished_run):
         np.testing.assert_allclose(b[col], a[col], rtol=1e-4, err_msg=col)
     np.testing.assert_allclose(read_csv(d / "eval.csv")["eval_return_mean"],
                                read_csv(ref_dir / "eval.csv")["eval_return_mean"], rtol=1e-4)
-
-
-def test_the_update_is_dispatched_before_the_host_waits_for_the_actions(tmp_path, monkeypatch):
-    """With a host env pool (dm-control, the synthetic task) the host fetches an agent step's actions only after
-    that step's update is dispatched behind them, so the device runs act and update back to back instead of idling
-    while the host fetches (docs/PERFORMANCE.md, session 74). Before: act fetched them, then the update went out."""
-    events = []
-
-    class Pending:  # the policy's actions as the loop holds them; fetching them onto the host is logged
-        def __init__(self, a, step):
-            self.a, self.step = a, step
-
-        def __array__(self, dtype=None, copy=None):
-            events.append(("fetch", self.step))
-            return np.asarray(self.a, dtype)
-
-    explore, make_step_fn = steps.explore, training.make_step_fn
-    monkeypatch.setattr(steps, "explore", lambda s, o, k, step: Pending(explore(s, o, k, step), int(step)))
-
-    def logged_step_fn(*args, **kw):
-        step_fn = make_step_fn(*args, **kw)
-
-        def step(states, buffers, accs, schedule_step, batch_size):
-            events.append(("update", int(schedule_step)))
-            return step_fn(states, buffers, accs, schedule_step, batch_size)
-        return step
-
-    monkeypatch.setattr(training, "make_step_fn", logged_step_fn)
-    cfg = tiny_run(tmp_path, env_steps=120, eval_every=0, checkpoint_every=0)
-    training.train(cfg, progress=False, quiet=True)
-    fetched = [k for kind, k in events if kind == "fetch"]
-    updated = sorted({k for kind, k in events if kind == "update"})
-    assert len(fetched) > 5 and fetched == updated, f"one fetch for each agent step with updates: {fetched}, {updated}"
-    for k in fetched:
-        i = events.index(("update", k))
-        assert i < events.index(("fetch", k)), (f"agent step {k}: the host waited for its actions before "
-                                                f"dispatching its update: {events[max(0, i - 3):i + 2]}")
 
 
 def test_several_worlds_per_seed(tmp_path):
