@@ -3,7 +3,8 @@ own runs of the same task and settings and DrQ's published 100K figures. One rec
 session 66 (H100; both tasks, both agents, no SLAC pre-training) -> results/learning/baselines_slac_pses.{png,json};
 session 68 (H200; cartpole_swingup, SLAC with 20,000 model pre-training updates) ->
 results/learning/baselines_slac_pses_s68.{png,json}; session 70 (H200; cartpole_swingup, DrQ + PSEs alone, to 100K)
--> results/learning/baselines_pses_s70.{png,json}.
+-> results/learning/baselines_pses_s70.{png,json}; session 75 (H100; SLAC alone with 5,000 model pre-training
+updates, to 100K: cartpole_swingup 3 seeds, cheetah_run 1 seed) -> results/learning/baselines_slac_s75.{png,json}.
 
     python results/scripts/analysis/summarize_baselines.py
 """
@@ -38,9 +39,20 @@ SESSIONS = {
         tasks=("cartpole_swingup",), agents=("drq_pses",), cut=False, slac=None,
         command="BASELINES=drq_pses bash results/scripts/gpu/gpu_baselines.sh start 100000 3 30000 520 "
                 "cartpole_swingup, then gpu_baselines.sh wait 230, gpu_baselines.sh stop (all runs had ended)"),
+    "baselines_slac_s75": dict(
+        raw=RES / "raw" / "h100_20261224_s75_slac", card="NVIDIA H100 80GB HBM3", date="2026-12-24",
+        tasks=("cartpole_swingup", "cheetah_run"), agents=("slac",), cut=False,
+        slac="SLAC (batch 256, 5K pre-training updates)",
+        command='SLAC_EXTRA="--catchup-updates 5000 --slac-pretrain-updates 5000" BASELINES=slac bash '
+                "results/scripts/gpu/gpu_baselines.sh start 100000 3 30000 520 cartpole_swingup, then "
+                "gpu_baselines.sh wait 240; the same with SEEDS 1 and cheetah_run (wait 540), then wait 110 "
+                "(all runs ended)"),
 }
 AGENTS = ("slac", "drq_pses")  # a session's default
 DRQ_PUBLISHED_100K = {"cartpole_swingup": (759, 92), "cheetah_run": (344, 67)}  # Yarats et al. 2021, Table 1
+# SLAC with one update per agent step ("SLACv1"), as reported in CURL's Table 1 (Laskin et al. 2020), 100K env
+# steps; SLAC's own paper reports no cartpole_swingup result
+SLAC_PUBLISHED_100K = {"cheetah_run": (319, 56)}
 # this project's earlier runs, same settings (the AMBS paper's optimiser, batch 128), for the same env steps
 REFERENCES = {
     "cartpole_swingup": ("AMBS (3 seeds, session 15)", RES / "learning" / "cartpole_swingup_ambs_f32_3seeds_100k"),
@@ -54,8 +66,9 @@ def eval_curve(run: Path) -> dict[int, float]:
 
 
 def seeds_curve(run: Path) -> dict:
-    """env step -> the seeds' returns, at the steps every seed reached."""
-    curves = [eval_curve(s) for s in sorted(run.glob("seed*")) if (s / "eval.csv").exists()]
+    """env step -> the seeds' returns, at the steps every seed reached (a one-seed run has no seed* folders)."""
+    dirs = sorted(run.glob("seed*")) or [run]
+    curves = [eval_curve(s) for s in dirs if (s / "eval.csv").exists()]
     steps = sorted(set.intersection(*(set(c) for c in curves)))
     return {"steps": steps, "returns": [[c[t] for c in curves] for t in steps], "n_seeds": len(curves)}
 
@@ -77,6 +90,8 @@ def summarize(rec: dict) -> dict:
         label, ref = REFERENCES[task]
         t["reference"] = {"label": label, **seeds_curve(ref)}
         t["drq_published_100k"] = DRQ_PUBLISHED_100K[task]
+        if "slac" in out["agents"] and task in SLAC_PUBLISHED_100K:
+            t["slac_published_100k"] = SLAC_PUBLISHED_100K[task]
         out["tasks"][task] = t
     return out
 
@@ -91,7 +106,7 @@ def plot(s: dict, png: Path) -> None:
             c = t[key]
             x, r = np.array(c["steps"]) / 1e3, np.array(c["returns"])
             n = c["n_seeds"]
-            ax.plot(x, r.mean(1), color=color, label=f"{label}, {n} seeds" if key != "reference" else label)
+            ax.plot(x, r.mean(1), color=color, label=f"{label}, {n} seed{'s' if n != 1 else ''}" if key != "reference" else label)
             ax.fill_between(x, r.mean(1) - r.std(1), r.mean(1) + r.std(1), color=color, alpha=0.2)
         if "drq_policy" in t:
             p = t["drq_policy"]
@@ -99,6 +114,10 @@ def plot(s: dict, png: Path) -> None:
                     label="DrQ policy for the pairs (1 seed)")
         m, sd = t["drq_published_100k"]
         ax.errorbar([100], [m], yerr=[sd], fmt="o", color="black", capsize=4, label="DrQ published, 100K")
+        if "slac_published_100k" in t:
+            m, sd = t["slac_published_100k"]
+            ax.errorbar([101.5], [m], yerr=[sd], fmt="s", color="tab:purple", capsize=4,
+                        label="SLAC published (CURL's Table 1), 100K")
         ax.set(title=f"{task} (clean background)", xlabel="env steps (K)", ylabel="eval return", xlim=(0, 105))
         ax.legend(fontsize=7, loc="upper left")
     cut = ", cut by the GPU budget" if s["cut"] else ""
