@@ -28,11 +28,12 @@ snapshot() {
   nvidia-smi --query-gpu=name,utilization.gpu,memory.used --format=csv,noheader
   for d in "$root"/*/; do
     v=$(basename "$d")
-    for s in "$d"seed*/; do
+    for s in "$d"seed*/ "$d"; do  # a one-seed run keeps its CSVs at the top of its folder
       [ -f "$s/train.csv" ] || continue
       last=$(tail -1 "$s/train.csv" | cut -d, -f1,4,5)
       ev=$(tail -n +2 "$s/eval.csv" 2>/dev/null | cut -d, -f1,4 | tr '\n' ' ')
-      echo "[diag] $v $(basename "$s"): last train (env_step,return,fps) $last | eval $ev"
+      n=$(basename "$s"); [ "$n" = "$v" ] && n=seed
+      echo "[diag] $v $n: last train (env_step,return,fps) $last | eval $ev"
     done
     grep -h -i -E "error|Traceback" "$root/$v.log" 2>/dev/null | head -3
   done
