@@ -106,7 +106,8 @@ def plot(s: dict, png: Path) -> None:
             c = t[key]
             x, r = np.array(c["steps"]) / 1e3, np.array(c["returns"])
             n = c["n_seeds"]
-            ax.plot(x, r.mean(1), color=color, label=f"{label}, {n} seed{'s' if n != 1 else ''}" if key != "reference" else label)
+            seeds = f"{n} seed{'s' if n != 1 else ''}"
+            ax.plot(x, r.mean(1), color=color, label=f"{label}, {seeds}" if key != "reference" else label)
             ax.fill_between(x, r.mean(1) - r.std(1), r.mean(1) + r.std(1), color=color, alpha=0.2)
         if "drq_policy" in t:
             p = t["drq_policy"]
