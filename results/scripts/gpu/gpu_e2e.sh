@@ -5,7 +5,8 @@
 # mjx set-up (two calls: scripts/gpu/pack_site.sh). usage: bash results/scripts/gpu/gpu_e2e.sh SEEDS LIMIT_S_PER_RUN "mjx dmc"
 # E2E_TREE=.base runs the library of another tree instead (a before/after pair on one card: `git archive REV
 # ambs_jax experiments | (mkdir -p .base && tar -x -C .base)` here, then this script twice in one call); its runs
-# are named e2e<N>_<backend>_base
+# are named e2e<N>_<backend>_base. E2E_TAG adds a suffix to the run names, E2E_ENV_STEPS sets the env steps (8000);
+# E2E_DRY=1 prints each run's command instead of running it. A warmed-up ABBA pair: scripts/gpu/gpu_e2e_pair.sh
 set -u
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 seeds=${1:-10}; lim=${2:-330}
@@ -23,12 +24,13 @@ nvidia-smi --query-gpu=name --format=csv,noheader; date -u
 mkdir -p /tmp/runs
 tree=${E2E_TREE:-.}; tag=$([ "$tree" = . ] || echo _base)
 for b in ${3:-mjx dmc}; do
-  name=e2e${seeds}_$b$tag
+  name=e2e${seeds}_$b$tag${E2E_TAG:-}
+  if [ -n "${E2E_DRY:-}" ]; then echo "[e2e dry] (cd $tree && python -m experiments.run ... --env-steps ${E2E_ENV_STEPS:-8000} --run-name $name)"; continue; fi
   # TERM at the limit (the run checkpoints and writes timing.json); KILL 15 s later if a compile still holds it,
   # so a call ends within LIMIT_S + ~50 s (those 15 s, then ~35 s for the site set-up and the tarball)
   # (python -m puts the tree it runs in first on sys.path: its ambs_jax, whatever PYTHONPATH holds)
   (cd "$tree" && timeout -s TERM -k 15 "$lim" python -m experiments.run --task cheetah_run --seeds "$seeds" \
-    --env-backend $b --env-steps 8000 --seed-steps 250 --eval-every 0 --eval-episodes 1 --checkpoint-every 0 \
+    --env-backend $b --env-steps "${E2E_ENV_STEPS:-8000}" --seed-steps 250 --eval-every 0 --eval-episodes 1 --checkpoint-every 0 \
     --no-save-replay --no-video --log-dir /tmp/runs --run-name $name --no-progress) 2>&1 | grep -v absl | tee /tmp/runs/$name.log \
     | tail -4
   # the pool warns once per kind of world when Warp dropped contacts (a one-world buffer did until session 58)
