@@ -6,12 +6,13 @@
 #   bash results/scripts/gpu/gpu_diag.sh start ENV_STEPS SEEDS WAIT_S VARIANT...   launch, wait, snapshot
 #   bash results/scripts/gpu/gpu_diag.sh wait WAIT_S                                wait (until all end), snapshot
 #   bash results/scripts/gpu/gpu_diag.sh flags VARIANT                              the variant's flags (dry run)
-# Variants: ambs drq drq_bf16 rep0 rep_head rep_head_bf16 model0 meta0 fixed_c no_c no_f dbc_weights paper (see flags_of).
+# Variants: ambs ambs_bf16 drq drq_bf16 rep0 rep_head rep_head_bf16 model0 meta0 fixed_c no_c no_f dbc_weights paper (see flags_of).
 set -u
 root=${DIAG_ROOT:-/tmp/diag}
 flags_of() {
   case $1 in
     ambs) echo "";;                                                     # the released code's AMBS
+    ambs_bf16) echo "--conv-dtype bfloat16";;                          # the same, bfloat16 conv trunk
     drq) echo "--agent drq";;                                           # no representation loss, 50-d embedding
     rep0) echo "--representation-weight 0 --model-weight 0";;           # no representation gradient; split + c kept
     rep_head) echo "--no-representation-trunk-grad";;                   # representation loss kept out of the trunk
