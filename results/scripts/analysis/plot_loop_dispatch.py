@@ -63,9 +63,8 @@ def plot(rows: list, out: Path) -> None:
 
 def main() -> None:
     rows = [row(p, i + 1, tree) for p, order in PASSES.items() for i, tree in enumerate(order)]
-    ratio = {p: next(r["ms_per_agent_step"] for r in rows if r["pass"] == p and r["tree"] == "after")
-             / next(r["ms_per_agent_step"] for r in rows if r["pass"] == p and r["tree"] == "before")
-             for p in PASSES}
+    ms = {(r["pass"], r["tree"]): r["ms_per_agent_step"] for r in rows}
+    ratio = {p: ms[p, "after"] / ms[p, "before"] for p in PASSES}
     out = RES / "loop_dispatch_h100"
     plot(rows, out)
     summary = {"what": __doc__.split("\nusage")[0], "card": rows[0]["device"], "date": "2026-12-24",

@@ -22,17 +22,19 @@ if [ "$lim" -lt "$min_lim" ]; then
 fi
 nvidia-smi --query-gpu=name --format=csv,noheader; date -u
 mkdir -p /tmp/runs
-tree=${E2E_TREE:-.}; tag=$([ "$tree" = . ] || echo _base)
+tree=${E2E_TREE:-.}; tag=$([ "$tree" = . ] || echo _base); steps=${E2E_ENV_STEPS:-8000}
 for b in ${3:-mjx dmc}; do
   name=e2e${seeds}_$b$tag${E2E_TAG:-}
-  if [ -n "${E2E_DRY:-}" ]; then echo "[e2e dry] (cd $tree && python -m experiments.run ... --env-steps ${E2E_ENV_STEPS:-8000} --run-name $name)"; continue; fi
+  if [ -n "${E2E_DRY:-}" ]; then
+    echo "[e2e dry] (cd $tree && python -m experiments.run ... --env-steps $steps --run-name $name)"; continue
+  fi
   # TERM at the limit (the run checkpoints and writes timing.json); KILL 15 s later if a compile still holds it,
   # so a call ends within LIMIT_S + ~50 s (those 15 s, then ~35 s for the site set-up and the tarball)
   # (python -m puts the tree it runs in first on sys.path: its ambs_jax, whatever PYTHONPATH holds)
   (cd "$tree" && timeout -s TERM -k 15 "$lim" python -m experiments.run --task cheetah_run --seeds "$seeds" \
-    --env-backend $b --env-steps "${E2E_ENV_STEPS:-8000}" --seed-steps 250 --eval-every 0 --eval-episodes 1 --checkpoint-every 0 \
-    --no-save-replay --no-video --log-dir /tmp/runs --run-name $name --no-progress) 2>&1 | grep -v absl | tee /tmp/runs/$name.log \
-    | tail -4
+    --env-backend $b --env-steps "$steps" --seed-steps 250 --eval-every 0 --eval-episodes 1 --checkpoint-every 0 \
+    --no-save-replay --no-video --log-dir /tmp/runs --run-name $name --no-progress) 2>&1 | grep -v absl \
+    | tee /tmp/runs/$name.log | tail -4
   # the pool warns once per kind of world when Warp dropped contacts (a one-world buffer did until session 58)
   echo "[e2e] $b: $(grep -ci overflow /tmp/runs/$name.log) console lines name an overflow"
   if [ "$seeds" = 1 ]; then dirs=/tmp/runs/$name; else dirs=$(ls -d /tmp/runs/$name/seed*); fi
