@@ -71,6 +71,18 @@ SESSIONS = {
         command='DIAG_ROOT=/tmp/slac20k SLAC_EXTRA="--catchup-updates 20000 --slac-pretrain-updates 20000" '
                 "BASELINES=slac bash results/scripts/gpu/gpu_baselines.sh start 100000 1 30000 555 "
                 "cartpole_swingup, then gpu_baselines.sh wait 105 (the run ended)"),
+    "baselines_s78": dict(
+        raw=RES / "raw" / "h200_20261225_s78_baselines", card="NVIDIA H200", date="2026-12-25",
+        commit="e91bdf1",
+        tasks=("cartpole_swingup", "cheetah_run"), cut=False,
+        task_agents={"cartpole_swingup": ("slac",), "cheetah_run": ("drq_pses",)},
+        slac="SLAC (batch 256, 20K pre-training updates, action repeat 4)",
+        pses="DrQ + PSEs (actor form, the authors')",
+        also={"cheetah_run": ("DrQ + PSEs, critic form (3 seeds, session 76)",
+                              RES / "raw" / "h100_20261225_s76_pses" / "cheetah_run-drq_pses")},
+        command='PAIRS="drq_pses:cheetah_run:3 slac:cartpole_swingup:1" SLAC_EXTRA="--catchup-updates 20000 '
+                '--slac-pretrain-updates 20000 --action-repeat 4" bash results/scripts/gpu/gpu_baselines.sh start '
+                "100000 3 30000 530, then gpu_baselines.sh wait 570, wait 530 (all runs ended)"),
 }
 AGENTS = ("slac", "drq_pses")  # a session's default (a record's "task_agents" names them per task)
 DRQ_PUBLISHED_100K = {"cartpole_swingup": (759, 92), "cheetah_run": (344, 67)}  # Yarats et al. 2021, Table 1
@@ -118,6 +130,7 @@ def summarize(rec: dict) -> dict:
     named = {a for v in rec.get("task_agents", {}).values() for a in v}  # a PAIRS session's agents, if any
     out = {"raw": str(raw.relative_to(RES.parent)), "card": rec["card"], "date": rec["date"],
            "commit": rec["commit"], "command": rec["command"], "slac_label": rec["slac"],
+           "pses_label": rec.get("pses", "DrQ + PSEs (critic form)"),
            "agents": list(rec.get("agents", sorted(named, key=AGENTS.index) or AGENTS)), "cut": rec.get("cut", True),
            "tasks": {}}
     for task in rec["tasks"]:
@@ -130,6 +143,9 @@ def summarize(rec: dict) -> dict:
                         "last_std": float(np.std(last))}
         if "drq_pses" in agents:  # the policy its pairs came from
             t["drq_policy"] = eval_curve(raw / f"{task}-drq_policy")
+        if task in rec.get("also", {}):  # an earlier run of the same task to compare with
+            label, run = rec["also"][task]
+            t["also"] = {"label": label, **seeds_curve(run)}
         label, ref = REFERENCES[task]
         t["reference"] = {"label": label, **seeds_curve(ref)}
         t["drq_published_100k"] = DRQ_PUBLISHED_100K[task]
@@ -145,14 +161,15 @@ def plot(s: dict, png: Path) -> None:
     n = len(s["tasks"])
     fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 4.2), squeeze=False)
     for ax, (task, t) in zip(axes[0], s["tasks"].items()):
-        lines = [x for x in (("slac", s["slac_label"], "tab:purple"), ("drq_pses", "DrQ + PSEs", "tab:green"))
+        lines = [x for x in (("slac", s["slac_label"], "tab:purple"), ("drq_pses", s["pses_label"], "tab:green"))
                  if x[0] in t] + [("reference", t["reference"]["label"], "tab:gray")]
+        lines += [("also", t["also"]["label"], "tab:olive")] if "also" in t else []
         for key, label, color in lines:
             c = t[key]
             x, r = np.array(c["steps"]) / 1e3, np.array(c["returns"])
             n = c["n_seeds"]
             seeds = f"{n} seed{'s' if n != 1 else ''}"
-            ax.plot(x, r.mean(1), color=color, label=f"{label}, {seeds}" if key != "reference" else label)
+            ax.plot(x, r.mean(1), color=color, label=f"{label}, {seeds}" if key in ("slac", "drq_pses") else label)
             ax.fill_between(x, r.mean(1) - r.std(1), r.mean(1) + r.std(1), color=color, alpha=0.2)
         if "drq_policy" in t:
             p = t["drq_policy"]
