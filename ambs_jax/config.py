@@ -210,6 +210,9 @@ class LearnerConfig:
         return self
 
     def _validate_slac(self) -> None:
+        if self.agent == "slac" and self.conv_impl != "xla":
+            raise ValueError(f"--conv-impl {self.conv_impl} runs the AMBS-family trunk's 3x3 convs; the slac agent's "
+                             "encoder and decoder run on XLA: drop --conv-impl")
         for name in ("slac_base_depth", "slac_latent1_dim", "slac_latent2_dim", "slac_model_hidden_dim",
                      "slac_model_batch_size"):
             if getattr(self, name) < 1:

@@ -99,9 +99,9 @@ def _agent_flags(a, d) -> None:
     a("--loss-form", choices=["official", "paper"],
       help="'official' = the released code's maths (default), 'paper' = the printed equations")
     a("--conv-dtype", choices=["float32", "bfloat16"],
-      help="compute dtype of the conv trunk (params, heads, losses stay float32). bfloat16: 1.27x faster update on "
-           "an H100; it learned as float32 did on cartpole_swingup (3 seeds, 100K: results/README.md), the only "
-           "task checked so far. Default float32")
+      help="compute dtype of the conv trunk (params, heads, losses stay float32; slac: its encoder and decoder). "
+           "bfloat16: 1.27x faster update on an H100; it learned as float32 did on cartpole_swingup (3 seeds, 100K: "
+           "results/README.md), the only task checked so far. Default float32")
     a("--conv-impl", choices=list(CONV_IMPLS),
       help="how the trunk's convs run: xla (default) | pallas (every layer by ambs_jax/conv_kernels.py) | "
            "pallas_first (the stride-2 first layer only: 1.6x faster than XLA's in bfloat16 on an H100, "
@@ -312,8 +312,10 @@ def main(argv=None) -> int:
             seeds = list(range(cfg.seed, cfg.seed + seeds)) if isinstance(seeds, int) else seeds
         cfg.validate()
         if cfg.learner.conv_dtype != "float32":
-            print(f"[run] note: --conv-dtype {cfg.learner.conv_dtype}: checked against float32 on cartpole_swingup only "
-                  f"(results/README.md); the published comparisons use float32", file=sys.stderr, flush=True)
+            checked = ("not yet checked against float32 by learning (docs/SLAC.md)" if cfg.learner.agent == "slac"
+                       else "checked against float32 on cartpole_swingup only (results/README.md)")
+            print(f"[run] note: --conv-dtype {cfg.learner.conv_dtype}: {checked}; the published comparisons use "
+                  "float32", file=sys.stderr, flush=True)
         set_compile_cache(ns.get("compile_cache"))
         tri = {"auto": None, "on": True, "off": False}
         training.train(cfg, resume=resume, progress=ns.get("progress", True), stop_after=ns.get("stop_after"),

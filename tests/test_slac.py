@@ -4,6 +4,7 @@ a training run and the benchmark end to end."""
 import dataclasses
 import json
 import math
+import re
 import types
 
 import chex
@@ -248,6 +249,44 @@ def test_the_agent_chooses_its_learner():
     obs, sac = np.zeros((3,) + OBS, np.uint8), types.SimpleNamespace(cfg=agent_config("sac"))
     assert agents.init_history(sac, obs) is obs  # AMBS's history is its frame stack itself
     assert agents.push_history(sac, obs, np.zeros((3, A)), obs[:1]) is not obs
+
+
+def _conv_dtypes(fn, *args) -> set:
+    """The result dtypes of every convolution in fn's printed jaxpr (nested jaxprs included); a convolution's result
+    has its operands' dtype."""
+    return set(re.findall(r":(\w+)\[[^\]]*\] = conv_general_dilated", str(jax.make_jaxpr(fn)(*args))))
+
+
+def test_bfloat16_convs_compute_in_bfloat16_and_stay_float32_outside(tiny):
+    """conv_dtype='bfloat16' (--conv-dtype): the encoder's and decoder's convolutions take bfloat16 operands, while
+    the parameters (the same as float32's, same key), features, frames' means, the update's metrics and the new
+    state stay float32 and close to float32's; float32 (the default) has no bfloat16 anywhere."""
+    cfg32, s32 = tiny
+    cfg16 = agent_config("slac", **TINY, conv_dtype="bfloat16")
+    s16 = slac.create(cfg16, OBS, A, jax.random.PRNGKey(0))
+    assert same(host(s16), host(s32))  # the dtype changes compute only
+    n32, n16 = model.make_networks(cfg32, A), model.make_networks(cfg16, A)
+    x = jax.random.uniform(jax.random.PRNGKey(1), (2, 3, 16, 16, 3))
+    z = jax.random.normal(jax.random.PRNGKey(2), (2, 3, TINY["slac_latent1_dim"] + TINY["slac_latent2_dim"]))
+    enc, dec = s32.model["encoder"], s32.model["decoder"]
+    assert _conv_dtypes(lambda p, x: n16.encoder.apply(p, x), enc, x) == {"bf16"}
+    assert _conv_dtypes(lambda p, z: n16.decoder.apply(p, z), dec, z) == {"bf16"}
+    assert _conv_dtypes(lambda p, x: n32.encoder.apply(p, x), enc, x) == {"f32"}
+    for f32, f16 in ((n32.encoder.apply(enc, x), n16.encoder.apply(enc, x)),
+                     (n32.decoder.apply(dec, z), n16.decoder.apply(dec, z))):
+        chex.assert_trees_all_equal_shapes_and_dtypes(f16, f32)
+        chex.assert_type(f16, jnp.float32)
+        np.testing.assert_allclose(f16, f32, rtol=0.05, atol=0.02 * float(jnp.abs(f32).max()))
+    w = windows()
+    t32, m32 = slac.update(jax.tree_util.tree_map(jnp.copy, s32), w)
+    t16, m16 = slac.update(jax.tree_util.tree_map(jnp.copy, s16), w)
+    leaves16, leaves32 = jax.tree_util.tree_leaves(t16), jax.tree_util.tree_leaves(t32)  # cfg differs: not trees
+    chex.assert_trees_all_equal_shapes_and_dtypes(leaves16, leaves32)
+    for k in ("model_loss", "image_log_lik", "kl_z1", "critic_loss"):
+        assert m16[k].dtype == jnp.float32
+        assert float(m16[k]) == pytest.approx(float(m32[k]), rel=0.02), k
+    with pytest.raises(ValueError, match="drop --conv-impl"):
+        agent_config("slac", conv_impl="pallas").validate()
 
 
 # ----------------------------------------------------------------------------------------------------------

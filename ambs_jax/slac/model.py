@@ -15,11 +15,14 @@ Shapes (B batch, T time steps, S = cfg.slac_image_size, b = cfg.slac_base_depth,
 The paper: "The networks for p(z2_1|z1_1), p(z1_{t+1}|z2_t, a_t), p(z2_{t+1}|z1_{t+1}, z2_t, a_t) and
 p(r_t|z_t, a_t, z_{t+1}) consist of two fully connected layers, each with 256 hidden units, and a Gaussian output
 layer"; q(z1_1|x_1) and q(z1_{t+1}|x_{t+1}, z2_t, a_t) are the same on the encoder's features; q of z2 IS the
-prior's network (shared). Kernels: Glorot uniform (the authors' TensorFlow default), biases zero.
+prior's network (shared). Kernels: Glorot uniform (the authors' TensorFlow default), biases zero. The encoder's and
+decoder's convolutions compute in cfg.conv_dtype (float32 by default; bfloat16 with --conv-dtype bfloat16), their
+parameters and outputs float32.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+import functools
+from typing import Any, NamedTuple
 
 import chex
 import flax.linen as nn
@@ -51,47 +54,50 @@ class GaussianMLP(nn.Module):
 
 
 class Encoder(nn.Module):
-    """Frames (..., S, S, 3) float in [0, 1] -> features (..., 8 base_depth)."""
+    """Frames (..., S, S, 3) float in [0, 1] -> float32 features (..., 8 base_depth). `dtype` is the convolutions'
+    compute dtype (LearnerConfig.conv_dtype); parameters and the output stay float32."""
 
     base_depth: int = 32
     image_size: int = 64
     slope: float = 0.2
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
         s, b = self.image_size, self.base_depth
         chex.assert_shape(x, (..., s, s, 3))
         lead = x.shape[:-3]
-        x = x.reshape((-1, s, s, 3))
+        x = x.reshape((-1, s, s, 3)).astype(self.dtype)
+        conv = functools.partial(nn.Conv, kernel_init=glorot, dtype=self.dtype, param_dtype=jnp.float32)
         for feats, k in ((b, 5), (2 * b, 3), (4 * b, 3), (8 * b, 3)):
-            x = nn.Conv(feats, (k, k), strides=(2, 2), padding="SAME", kernel_init=glorot)(x)
-            x = nn.leaky_relu(x, self.slope)
+            x = nn.leaky_relu(conv(feats, (k, k), strides=(2, 2), padding="SAME")(x), self.slope)
         last = s // 16
-        x = nn.leaky_relu(nn.Conv(8 * b, (last, last), padding="VALID", kernel_init=glorot)(x), self.slope)
+        x = nn.leaky_relu(conv(8 * b, (last, last), padding="VALID")(x), self.slope)
         chex.assert_shape(x, (None, 1, 1, 8 * b))
-        return x.reshape(lead + (8 * b,))
+        return x.reshape(lead + (8 * b,)).astype(jnp.float32)
 
 
 class Decoder(nn.Module):
-    """Latent (..., d) -> the mean of p(x_t | z_t), (..., S, S, 3)."""
+    """Latent (..., d) -> the float32 mean of p(x_t | z_t), (..., S, S, 3); `dtype` as the Encoder's."""
 
     base_depth: int = 32
     image_size: int = 64
     slope: float = 0.2
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, z):
         s, b = self.image_size, self.base_depth
         lead = z.shape[:-1]
-        x = z.reshape((-1, 1, 1, z.shape[-1]))
+        x = z.reshape((-1, 1, 1, z.shape[-1])).astype(self.dtype)
+        deconv = functools.partial(nn.ConvTranspose, kernel_init=glorot, dtype=self.dtype, param_dtype=jnp.float32)
         first = s // 16
-        x = nn.leaky_relu(nn.ConvTranspose(8 * b, (first, first), padding="VALID", kernel_init=glorot)(x), self.slope)
+        x = nn.leaky_relu(deconv(8 * b, (first, first), padding="VALID")(x), self.slope)
         for feats in (4 * b, 2 * b, b):
-            x = nn.ConvTranspose(feats, (3, 3), strides=(2, 2), padding="SAME", kernel_init=glorot)(x)
-            x = nn.leaky_relu(x, self.slope)
-        x = nn.ConvTranspose(3, (5, 5), strides=(2, 2), padding="SAME", kernel_init=glorot)(x)
+            x = nn.leaky_relu(deconv(feats, (3, 3), strides=(2, 2), padding="SAME")(x), self.slope)
+        x = deconv(3, (5, 5), strides=(2, 2), padding="SAME")(x)
         chex.assert_shape(x, (None, s, s, 3))
-        return x.reshape(lead + (s, s, 3))
+        return x.reshape(lead + (s, s, 3)).astype(jnp.float32)
 
 
 class SequenceActor(nn.Module):
@@ -138,8 +144,8 @@ def make_networks(cfg: LearnerConfig, action_dim: int) -> Networks:
     d1, d2, h, slope = cfg.slac_latent1_dim, cfg.slac_latent2_dim, cfg.slac_model_hidden_dim, cfg.slac_leaky_slope
     gauss = lambda out: GaussianMLP(out, h, slope)  # noqa: E731
     return Networks(
-        encoder=Encoder(cfg.slac_base_depth, cfg.slac_image_size, slope),
-        decoder=Decoder(cfg.slac_base_depth, cfg.slac_image_size, slope),
+        encoder=Encoder(cfg.slac_base_depth, cfg.slac_image_size, slope, jnp.dtype(cfg.conv_dtype)),
+        decoder=Decoder(cfg.slac_base_depth, cfg.slac_image_size, slope, jnp.dtype(cfg.conv_dtype)),
         q_z1_first=gauss(d1), q_z1=gauss(d1), p_z2_first=gauss(d2), p_z1=gauss(d1), p_z2=gauss(d2),
         reward=gauss(1),
         actor=SequenceActor(action_dim, cfg.hidden_dim, cfg.actor_log_std_min, cfg.actor_log_std_max),
