@@ -7,9 +7,11 @@ results/learning/baselines_slac_pses_s68.{png,json}; session 70 (H200; cartpole_
 updates, to 100K: cartpole_swingup 3 seeds, cheetah_run 1 seed) -> results/learning/baselines_slac_s75.{png,json};
 session 76 (H100; cheetah_run, DrQ + PSEs alone, 3 seeds to 100K) -> results/learning/baselines_pses_s76.{png,json};
 session 76 (H100; cartpole_swingup, SLAC with 20,000 model pre-training updates, 1 seed to 100K) ->
-results/learning/baselines_slac_s76.{png,json}. Each JSON names the card, date, the device checkout's commit and the
-command. Every SLAC panel also draws the SLAC authors' own runs to 100K (results/reference/slac_released.json, from
-slac_reference.py).
+results/learning/baselines_slac_s76.{png,json}; session 78 (H200; SLAC on cartpole_swingup at action repeat 4, 1 seed,
+and DrQ + PSEs in the authors' form on cheetah_run, 3 seeds, at once) -> results/learning/baselines_s78.{png,json}.
+A record's "merge" adds an earlier run's seeds of the same configuration to a run's (its JSON says which). Each JSON
+names the card, date, the device checkout's commit and the command. Every SLAC panel also draws the SLAC authors'
+own runs to 100K (results/reference/slac_released.json, from slac_reference.py).
 
     python results/scripts/analysis/summarize_baselines.py
 """
@@ -103,9 +105,10 @@ def eval_curve(run: Path) -> dict[int, float]:
     return {int(t): float(r) for t, r in zip(cols["env_step"], cols["eval_return_mean"])}
 
 
-def seeds_curve(run: Path) -> dict:
-    """env step -> the seeds' returns, at the steps every seed reached (a one-seed run has no seed* folders)."""
-    dirs = sorted(run.glob("seed*")) or [run]
+def seeds_curve(run: Path, *more: Path) -> dict:
+    """env step -> the seeds' returns, at the steps every seed reached (a one-seed run has no seed* folders); `more`
+    are earlier runs of the same configuration whose seeds join this run's (a record's "merge")."""
+    dirs = [d for r in (*more, run) for d in (sorted(r.glob("seed*")) or [r])]
     curves = [eval_curve(s) for s in dirs if (s / "eval.csv").exists()]
     steps = sorted(set.intersection(*(set(c) for c in curves)))
     return {"steps": steps, "returns": [[c[t] for c in curves] for t in steps], "n_seeds": len(curves)}
@@ -137,7 +140,10 @@ def summarize(rec: dict) -> dict:
         agents = rec.get("task_agents", {}).get(task, out["agents"])  # a PAIRS session: each task its own agents
         t = {}
         for agent in agents:
-            c = seeds_curve(raw / f"{task}-{agent}")
+            more = rec.get("merge", {}).get(task, {}).get(agent, ())
+            c = seeds_curve(raw / f"{task}-{agent}", *more)
+            if more:
+                c["merged_from"] = [str(m.relative_to(RES.parent)) for m in more]
             last = c["returns"][-1]
             t[agent] = {**c, "last_step": c["steps"][-1], "last_mean": float(np.mean(last)),
                         "last_std": float(np.std(last))}
