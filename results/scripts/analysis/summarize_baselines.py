@@ -87,6 +87,7 @@ SESSIONS = {
                 "100000 3 30000 530, then gpu_baselines.sh wait 570, wait 530 (all runs ended)"),
 }
 AGENTS = ("slac", "drq_pses")  # a session's default (a record's "task_agents" names them per task)
+KNOWN = AGENTS + ("drq",)  # drq: DrQ run alongside, the same-settings reference (PAIRS sessions only)
 DRQ_PUBLISHED_100K = {"cartpole_swingup": (759, 92), "cheetah_run": (344, 67)}  # Yarats et al. 2021, Table 1
 # SLAC with one update per agent step ("SLACv1"), as reported in CURL's Table 1 (Laskin et al. 2020), 100K env
 # steps
@@ -134,7 +135,7 @@ def summarize(rec: dict) -> dict:
     out = {"raw": str(raw.relative_to(RES.parent)), "card": rec["card"], "date": rec["date"],
            "commit": rec["commit"], "command": rec["command"], "slac_label": rec["slac"],
            "pses_label": rec.get("pses", "DrQ + PSEs (critic form)"),
-           "agents": list(rec.get("agents", sorted(named, key=AGENTS.index) or AGENTS)), "cut": rec.get("cut", True),
+           "agents": list(rec.get("agents", sorted(named, key=KNOWN.index) or AGENTS)), "cut": rec.get("cut", True),
            "tasks": {}}
     for task in rec["tasks"]:
         agents = rec.get("task_agents", {}).get(task, out["agents"])  # a PAIRS session: each task its own agents
@@ -152,8 +153,13 @@ def summarize(rec: dict) -> dict:
         if task in rec.get("also", {}):  # an earlier run of the same task to compare with
             label, run = rec["also"][task]
             t["also"] = {"label": label, **seeds_curve(run)}
-        label, ref = REFERENCES[task]
-        t["reference"] = {"label": label, **seeds_curve(ref)}
+        if "drq" in agents:  # DrQ run alongside (gpu_baselines.sh's drq chain): the reference
+            n = t["drq"]["n_seeds"]
+            t["reference"] = {"label": f"DrQ ({n} seed{'s' if n != 1 else ''}, same settings and session)",
+                              **{k: t["drq"][k] for k in ("steps", "returns", "n_seeds")}}
+        else:
+            label, ref = REFERENCES[task]
+            t["reference"] = {"label": label, **seeds_curve(ref)}
         t["drq_published_100k"] = DRQ_PUBLISHED_100K[task]
         if "slac" in agents and task in SLAC_PUBLISHED_100K:
             t["slac_published_100k"] = SLAC_PUBLISHED_100K[task]
@@ -216,7 +222,7 @@ def write(s: dict, stem: Path) -> None:
     stem.with_suffix(".json").write_text(json.dumps(s, indent=1) + "\n")
     plot(s, stem.with_suffix(".png"))
     for task, t in s["tasks"].items():
-        for agent in (name for name in AGENTS if name in t):
+        for agent in (name for name in KNOWN if name in t):
             a = t[agent]
             print(f"{task:17s} {agent:9s} {a['last_step']:>6,} env steps: {a['last_mean']:6.1f} ± {a['last_std']:5.1f} "
                   f"({', '.join(f'{v:.1f}' for v in a['returns'][-1])})")

@@ -11,7 +11,8 @@
 # ("slac:cartpole_swingup:1 drq_pses:cheetah_run": both on one card, the TASK arguments unread, SEEDS where a chain
 # names none); SLAC_EXTRA adds flags to the SLAC runs (e.g.
 # "--catchup-updates 20000 --slac-pretrain-updates 20000"), PSES_EXTRA to the DrQ + PSEs runs (e.g.
-# "--pses-embedding critic --no-representation-trunk-grad"; not to the DrQ policy run).
+# "--pses-embedding critic --no-representation-trunk-grad"; not to the DrQ policy run). Agent drq (PAIRS only, e.g.
+# "drq_pses:cheetah_run drq:cheetah_run") runs DrQ itself alongside as the same-settings reference, DRQ_EXTRA its flags.
 # Stop runs with `stop`, never an inline `pkill -f "experiments.run --task"`: that pattern is in the device
 # call's own command line, so it kills the call's shell (session 66, as in session 62).
 set -u
@@ -33,7 +34,9 @@ chain() {  # one detached chain: AGENT TASK STEPS SEEDS POLICY_STEPS
     drq_pses)
       echo "run $t ${t}-drq_policy $psteps --agent drq && run $t ${t}-drq_pses $steps --agent drq_pses" \
            "--seeds $seeds --pses-policy $DIAG_ROOT/${t}-drq_policy ${PSES_EXTRA:-}";;
-    *) echo "[baselines] unknown agent $a (slac, drq_pses)" >&2; return 2;;
+    drq)  # DrQ itself in the same settings: the reference DrQ + PSEs is compared with
+      echo "run $t ${t}-drq $steps --agent drq --seeds $seeds ${DRQ_EXTRA:-}";;
+    *) echo "[baselines] unknown agent $a (slac, drq_pses, drq)" >&2; return 2;;
   esac
 }
 chains() {  # the commands, one detached chain a line: PAIRS ("slac:cartpole_swingup drq_pses:cheetah_run") if
