@@ -8,6 +8,7 @@ import re
 import types
 
 import chex
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -249,6 +250,32 @@ def test_the_agent_chooses_its_learner():
     obs, sac = np.zeros((3,) + OBS, np.uint8), types.SimpleNamespace(cfg=agent_config("sac"))
     assert agents.init_history(sac, obs) is obs  # AMBS's history is its frame stack itself
     assert agents.push_history(sac, obs, np.zeros((3, A)), obs[:1]) is not obs
+
+
+def test_the_whole_input_layers_are_the_convolutions_they_replace():
+    """The encoder's last layer (a VALID k x k conv of a k x k input) and the decoder's first (a VALID transposed conv
+    of a 1 x 1 input) are matmuls: with the same parameters they give nn.Conv's and nn.ConvTranspose's outputs and
+    a float64 NumPy reference's, and only the other eight layers stay convolutions."""
+    rng = np.random.default_rng(0)
+    x, z = rng.normal(size=(5, 4, 4, 6)), rng.normal(size=(5, 1, 1, 6))
+    for mine, flax_layer, inp in ((model.WholeInputConv(7, 4), nn.Conv(7, (4, 4), padding="VALID"), x),
+                                  (model.PointConvTranspose(7, 4), nn.ConvTranspose(7, (4, 4), padding="VALID"), z)):
+        p = mine.init(jax.random.PRNGKey(1), jnp.asarray(inp, jnp.float32))
+        p = jax.tree_util.tree_map(lambda a: a + 0.1, p)  # a non-zero bias
+        assert jax.tree_util.tree_structure(p) == jax.tree_util.tree_structure(
+            flax_layer.init(jax.random.PRNGKey(1), jnp.asarray(inp, jnp.float32)))
+        got = np.asarray(mine.apply(p, jnp.asarray(inp, jnp.float32)))
+        np.testing.assert_allclose(got, flax_layer.apply(p, jnp.asarray(inp, jnp.float32)), rtol=1e-5, atol=1e-5)
+        k, b = (np.asarray(p["params"][n], np.float64) for n in ("kernel", "bias"))
+        ref = (np.einsum("nijc,ijcf->nf", inp, k)[:, None, None] if inp is x
+               else np.einsum("nc,ijcf->nijf", inp[:, 0, 0], k[::-1, ::-1])) + b
+        chex.assert_shape(got, ref.shape)
+        np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
+    cfg = agent_config("slac", **TINY)
+    nets, s = model.make_networks(cfg, A), slac.create(cfg, OBS, A, jax.random.PRNGKey(0))
+    for net, arg in ((nets.encoder, jnp.zeros((2, 16, 16, 3))), (nets.decoder, jnp.zeros((2, 12)))):
+        txt = str(jax.make_jaxpr(lambda p, a: net.apply(p, a))(s.model[type(net).__name__.lower()], arg))
+        assert txt.count("= conv_general_dilated") == 4
 
 
 def _conv_dtypes(fn, *args) -> set:

@@ -53,6 +53,45 @@ class GaussianMLP(nn.Module):
         return mean, std
 
 
+class WholeInputConv(nn.Module):
+    """A VALID convolution whose k x k kernel covers its whole k x k input, (N, k, k, C) -> (N, 1, 1, F), computed as
+    the one matmul it is. Parameters as nn.Conv's ("kernel" (k, k, C, F), "bias" (F,)), so a module named as the
+    Conv it replaces keeps that Conv's parameters, their initial values and checkpoints. As a convolution, XLA
+    pads its gradient with respect to the input to (2k - 1)^2 and convolves the whole padded window."""
+
+    features: int
+    size: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        k = self.size
+        chex.assert_shape(x, (None, k, k, None))
+        kernel = self.param("kernel", glorot, (k, k, x.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        y = jnp.einsum("nijc,ijcf->nf", x.astype(self.dtype), kernel.astype(self.dtype)) + bias.astype(self.dtype)
+        return y[:, None, None, :]
+
+
+class PointConvTranspose(nn.Module):
+    """A VALID transposed convolution of a 1 x 1 input, (N, 1, 1, C) -> (N, k, k, F): out[i, j] = x . kernel[k - 1 - i,
+    k - 1 - j] + bias (nn.ConvTranspose's spatially flipped kernel, transpose_kernel=False), computed as the one
+    matmul it is. Parameters as nn.ConvTranspose's; as a convolution XLA would pad the 1 x 1 input to (2k - 1)^2."""
+
+    features: int
+    size: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        k = self.size
+        chex.assert_shape(x, (None, 1, 1, None))
+        kernel = self.param("kernel", glorot, (k, k, x.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        flipped = kernel[::-1, ::-1].astype(self.dtype)
+        return jnp.einsum("nc,ijcf->nijf", x[:, 0, 0].astype(self.dtype), flipped) + bias.astype(self.dtype)
+
+
 class Encoder(nn.Module):
     """Frames (..., S, S, 3) float in [0, 1] -> float32 features (..., 8 base_depth). `dtype` is the convolutions'
     compute dtype (LearnerConfig.conv_dtype); parameters and the output stay float32."""
@@ -72,7 +111,7 @@ class Encoder(nn.Module):
         for feats, k in ((b, 5), (2 * b, 3), (4 * b, 3), (8 * b, 3)):
             x = nn.leaky_relu(conv(feats, (k, k), strides=(2, 2), padding="SAME")(x), self.slope)
         last = s // 16
-        x = nn.leaky_relu(conv(8 * b, (last, last), padding="VALID")(x), self.slope)
+        x = nn.leaky_relu(WholeInputConv(8 * b, last, self.dtype, name="Conv_4")(x), self.slope)
         chex.assert_shape(x, (None, 1, 1, 8 * b))
         return x.reshape(lead + (8 * b,)).astype(jnp.float32)
 
@@ -92,10 +131,11 @@ class Decoder(nn.Module):
         x = z.reshape((-1, 1, 1, z.shape[-1])).astype(self.dtype)
         deconv = functools.partial(nn.ConvTranspose, kernel_init=glorot, dtype=self.dtype, param_dtype=jnp.float32)
         first = s // 16
-        x = nn.leaky_relu(deconv(8 * b, (first, first), padding="VALID")(x), self.slope)
-        for feats in (4 * b, 2 * b, b):
-            x = nn.leaky_relu(deconv(feats, (3, 3), strides=(2, 2), padding="SAME")(x), self.slope)
-        x = deconv(3, (5, 5), strides=(2, 2), padding="SAME")(x)
+        x = nn.leaky_relu(PointConvTranspose(8 * b, first, self.dtype, name="ConvTranspose_0")(x), self.slope)
+        for i, feats in enumerate((4 * b, 2 * b, b), start=1):  # named: ConvTranspose_0 is the matmul's
+            x = nn.leaky_relu(deconv(feats, (3, 3), strides=(2, 2), padding="SAME", name=f"ConvTranspose_{i}")(x),
+                              self.slope)
+        x = deconv(3, (5, 5), strides=(2, 2), padding="SAME", name="ConvTranspose_4")(x)
         chex.assert_shape(x, (None, s, s, 3))
         return x.reshape(lead + (s, s, 3)).astype(jnp.float32)
 
