@@ -3,7 +3,8 @@
 #   bash results/scripts/gpu/gpu_slac_speed.sh BEFORE_COMMIT [benchmark flags...]
 # Times `experiments.benchmark --agent slac --batch-sizes 256` at BEFORE_COMMIT (a `git archive` of it under
 # /tmp/slac_before) and in this tree, alternating twice so drift shows, then this tree with --precision bfloat16.
-# Writes $OUT/slac_{before,after}_{1,2}.json and $OUT/slac_after_bf16.json, and prints one line per file.
+# Writes $OUT/slac_{before,after}_{1,2}.json and $OUT/slac_after_bf16.json, and prints one line per file; then
+# profiles this tree's pre-training update ($OUT/profile_slac_pretrain_after.json, its kernel table printed).
 # Extra flags go to every benchmark (a CPU dry run: --quick --tiny-net --iters 2 --windows 2 --warmup 1).
 set -eu
 before=$1; shift
@@ -26,4 +27,8 @@ for pass in 1 2; do
   bench "$PWD" "$out/slac_after_$pass.json" "$@"
 done
 bench "$PWD" "$out/slac_after_bf16.json" --precision bfloat16 "$@"
+# the kernels left in this tree's model step (which convolutions still run as FFTs); PROFILE_FLAGS for a dry run
+(PYTHONPATH="$site:$PWD" python -m experiments.profile_update --agent slac --slac-pretrain --batch-size 256 \
+   --updates 20 --out "$out/profile_slac_pretrain_after.json" ${PROFILE_FLAGS:-} > "$out/profile.log" 2>&1) \
+  && grep -A16 "^profile:" "$out/profile.log" || tail -5 "$out/profile.log"
 rm -f "$out"/*.log
