@@ -274,14 +274,13 @@ def test_the_whole_input_layers_are_the_convolutions_they_replace():
     cfg = agent_config("slac", **TINY)
     nets, s = model.make_networks(cfg, A), slac.create(cfg, OBS, A, jax.random.PRNGKey(0))
     for net, arg in ((nets.encoder, jnp.zeros((2, 16, 16, 3))), (nets.decoder, jnp.zeros((2, 12)))):
-        txt = str(jax.make_jaxpr(lambda p, a: net.apply(p, a))(s.model[type(net).__name__.lower()], arg))
-        assert txt.count("= conv_general_dilated") == 4
+        assert len(_conv_dtypes(lambda p, a: net.apply(p, a), s.model[type(net).__name__.lower()], arg)) == 4
 
 
-def _conv_dtypes(fn, *args) -> set:
-    """The result dtypes of every convolution in fn's printed jaxpr (nested jaxprs included); a convolution's result
+def _conv_dtypes(fn, *args) -> list:
+    """The result dtype of each convolution in fn's printed jaxpr (nested jaxprs included); a convolution's result
     has its operands' dtype."""
-    return set(re.findall(r":(\w+)\[[^\]]*\] = conv_general_dilated", str(jax.make_jaxpr(fn)(*args))))
+    return re.findall(r":(\w+)\[[^\]]*\] = conv_general_dilated", str(jax.make_jaxpr(fn)(*args)))
 
 
 def test_bfloat16_convs_compute_in_bfloat16_and_stay_float32_outside(tiny):
@@ -296,9 +295,9 @@ def test_bfloat16_convs_compute_in_bfloat16_and_stay_float32_outside(tiny):
     x = jax.random.uniform(jax.random.PRNGKey(1), (2, 3, 16, 16, 3))
     z = jax.random.normal(jax.random.PRNGKey(2), (2, 3, TINY["slac_latent1_dim"] + TINY["slac_latent2_dim"]))
     enc, dec = s32.model["encoder"], s32.model["decoder"]
-    assert _conv_dtypes(lambda p, x: n16.encoder.apply(p, x), enc, x) == {"bf16"}
-    assert _conv_dtypes(lambda p, z: n16.decoder.apply(p, z), dec, z) == {"bf16"}
-    assert _conv_dtypes(lambda p, x: n32.encoder.apply(p, x), enc, x) == {"f32"}
+    assert set(_conv_dtypes(lambda p, x: n16.encoder.apply(p, x), enc, x)) == {"bf16"}
+    assert set(_conv_dtypes(lambda p, z: n16.decoder.apply(p, z), dec, z)) == {"bf16"}
+    assert set(_conv_dtypes(lambda p, x: n32.encoder.apply(p, x), enc, x)) == {"f32"}
     for f32, f16 in ((n32.encoder.apply(enc, x), n16.encoder.apply(enc, x)),
                      (n32.decoder.apply(dec, z), n16.decoder.apply(dec, z))):
         chex.assert_trees_all_equal_shapes_and_dtypes(f16, f32)

@@ -53,6 +53,14 @@ class GaussianMLP(nn.Module):
         return mean, std
 
 
+def _conv_params(module: nn.Module, in_features: int):
+    """nn.Conv's / nn.ConvTranspose's float32 parameters, declared in `module` (with `size` and `features`): "kernel"
+    (size, size, in_features, features), Glorot uniform, and "bias" (features,), zeros."""
+    k = module.size
+    kernel = module.param("kernel", glorot, (k, k, in_features, module.features), jnp.float32)
+    return kernel, module.param("bias", nn.initializers.zeros_init(), (module.features,), jnp.float32)
+
+
 class WholeInputConv(nn.Module):
     """A VALID convolution whose k x k kernel covers its whole k x k input, (N, k, k, C) -> (N, 1, 1, F), computed as
     the one matmul it is. Parameters as nn.Conv's ("kernel" (k, k, C, F), "bias" (F,)), so a module named as the
@@ -65,10 +73,8 @@ class WholeInputConv(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        k = self.size
-        chex.assert_shape(x, (None, k, k, None))
-        kernel = self.param("kernel", glorot, (k, k, x.shape[-1], self.features), jnp.float32)
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        chex.assert_shape(x, (None, self.size, self.size, None))
+        kernel, bias = _conv_params(self, x.shape[-1])
         y = jnp.einsum("nijc,ijcf->nf", x.astype(self.dtype), kernel.astype(self.dtype)) + bias.astype(self.dtype)
         return y[:, None, None, :]
 
@@ -84,10 +90,8 @@ class PointConvTranspose(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        k = self.size
         chex.assert_shape(x, (None, 1, 1, None))
-        kernel = self.param("kernel", glorot, (k, k, x.shape[-1], self.features), jnp.float32)
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        kernel, bias = _conv_params(self, x.shape[-1])
         flipped = kernel[::-1, ::-1].astype(self.dtype)
         return jnp.einsum("nc,ijcf->nijf", x[:, 0, 0].astype(self.dtype), flipped) + bias.astype(self.dtype)
 
