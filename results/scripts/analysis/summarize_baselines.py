@@ -8,7 +8,9 @@ updates, to 100K: cartpole_swingup 3 seeds, cheetah_run 1 seed) -> results/learn
 session 76 (H100; cheetah_run, DrQ + PSEs alone, 3 seeds to 100K) -> results/learning/baselines_pses_s76.{png,json};
 session 76 (H100; cartpole_swingup, SLAC with 20,000 model pre-training updates, 1 seed to 100K) ->
 results/learning/baselines_slac_s76.{png,json}; session 78 (H200; SLAC on cartpole_swingup at action repeat 4, 1 seed,
-and DrQ + PSEs in the authors' form on cheetah_run, 3 seeds, at once) -> results/learning/baselines_s78.{png,json}.
+and DrQ + PSEs in the authors' form on cheetah_run, 3 seeds, at once) -> results/learning/baselines_s78.{png,json}; session 80 (H100; SLAC seeds 1-2 of
+session 78's cartpole_swingup and session 75's cheetah_run configurations, seed 0 merged from those runs) ->
+results/learning/baselines_slac_s80.{png,json}.
 A record's "merge" adds an earlier run's seeds of the same configuration to a run's (its JSON says which). Each JSON
 names the card, date, the device checkout's commit and the command. Every SLAC panel also draws the SLAC authors'
 own runs to 100K (results/reference/slac_released.json, from slac_reference.py).
@@ -85,6 +87,22 @@ SESSIONS = {
         command='PAIRS="drq_pses:cheetah_run:3 slac:cartpole_swingup:1" SLAC_EXTRA="--catchup-updates 20000 '
                 '--slac-pretrain-updates 20000 --action-repeat 4" bash results/scripts/gpu/gpu_baselines.sh start '
                 "100000 3 30000 530, then gpu_baselines.sh wait 570, wait 530 (all runs ended)"),
+    "baselines_slac_s80": dict(
+        raw=RES / "raw" / "h100_20261225_s80_baselines", date="2026-12-25",
+        card="NVIDIA H100 80GB HBM3; cartpole_swingup's seed 0 NVIDIA H200 (session 78)",
+        commit="c6c8fd8 (the decoder's strided kernel gradients, 4676f85: the same maths as the earlier seeds')",
+        tasks=("cartpole_swingup", "cheetah_run"), agents=("slac",), cut=False,
+        task_slac={"cartpole_swingup": "SLAC (batch 256, 20K pre-training updates, action repeat 4)",
+                   "cheetah_run": "SLAC (batch 256, 5K pre-training updates)"},
+        slac="SLAC (batch 256)",
+        merge={"cartpole_swingup": {"slac": [RES / "raw" / "h200_20261225_s78_baselines" / "cartpole_swingup-slac"]},
+               "cheetah_run": {"slac": [RES / "raw" / "h100_20261224_s75_slac" / "cheetah_run-slac"]}},
+        command='PAIRS="slac:cartpole_swingup:2" SLAC_EXTRA="--seed 1 --catchup-updates 20000 '
+                '--slac-pretrain-updates 20000 --action-repeat 4" bash results/scripts/gpu/gpu_baselines.sh start '
+                '100000 2 30000 0; PAIRS="slac:cheetah_run:2" SLAC_EXTRA="--seed 1 --catchup-updates 5000 '
+                '--slac-pretrain-updates 5000" bash results/scripts/gpu/gpu_baselines.sh start 100000 2 30000 540, '
+                "then gpu_baselines.sh wait 560, wait 280 (all runs ended); seeds 1-2, seed 0 merged from the "
+                "earlier run of each configuration"),
 }
 AGENTS = ("slac", "drq_pses")  # a session's default (a record's "task_agents" names them per task)
 KNOWN = AGENTS + ("drq",)  # drq: DrQ run alongside, the same-settings reference (PAIRS sessions only)
@@ -165,6 +183,7 @@ def summarize(rec: dict) -> dict:
             t["slac_published_100k"] = SLAC_PUBLISHED_100K[task]
         if "slac" in agents:
             t["slac_released"] = slac_released(task)
+            t["slac_label"] = rec.get("task_slac", {}).get(task, rec["slac"])  # a task's own SLAC settings
         out["tasks"][task] = t
     return out
 
@@ -173,7 +192,7 @@ def plot(s: dict, png: Path) -> None:
     n = len(s["tasks"])
     fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 4.2), squeeze=False)
     for ax, (task, t) in zip(axes[0], s["tasks"].items()):
-        lines = [x for x in (("slac", s["slac_label"], "tab:purple"), ("drq_pses", s["pses_label"], "tab:green"))
+        lines = [x for x in (("slac", t.get("slac_label"), "tab:purple"), ("drq_pses", s["pses_label"], "tab:green"))
                  if x[0] in t] + [("reference", t["reference"]["label"], "tab:gray")]
         lines += [("also", t["also"]["label"], "tab:olive")] if "also" in t else []
         for key, label, color in lines:
