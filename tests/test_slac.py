@@ -213,6 +213,19 @@ def test_pretrain_updates_train_the_model_alone_then_everything(tiny):
         dataclasses.replace(cfg, slac_pretrain_updates=-1).validate()
 
 
+def test_the_update_has_no_loop_on_the_gpu(tiny):
+    """The filter's 8-step scan is unrolled, so the update lowered for CUDA (exported here on the CPU) has no while
+    loop: each iteration of one made the host read its predicate back (the SLAC profile's ~2.5 ms gap an update,
+    before a `loop_compare` kernel). The rolled scan gave three: the model loss's filter, its gradient, the
+    latents' filter. The pre-training switch stays the one conditional."""
+    cfg, s = tiny
+    for pretrain, conds in ((0, 0), (2, 1)):
+        s2 = s.replace(cfg=dataclasses.replace(cfg, slac_pretrain_updates=pretrain))
+        text = jax.export.export(jax.jit(slac._update), platforms=["cuda"])(s2, windows()).mlir_module()
+        assert text.count("stablehlo.while") == 0, pretrain
+        assert text.count("stablehlo.case") == conds, pretrain
+
+
 def test_act_reads_the_history_and_the_history_rolls(tiny):
     cfg, s = tiny
     L = cfg.slac_sequence_length

@@ -59,7 +59,9 @@ def _sample(key, mean, std):
 
 
 def filter_posterior(nets, params, features, actions, key) -> Posterior:
-    """Sample z_{1:L+1} ~ q given the frames' features (B, L + 1, F) and actions (B, L, A) (a lax.scan over t)."""
+    """Sample z_{1:L+1} ~ q given the frames' features (B, L + 1, F) and actions (B, L, A): a lax.scan over t,
+    unrolled (L is 8), since on a GPU a rolled one is a while loop whose predicate the host reads back every
+    iteration (docs/SLAC.md)."""
     chex.assert_rank([features, actions], 3)
     b, t_len, _ = features.shape
     chex.assert_shape(actions, (b, t_len - 1, None))
@@ -80,7 +82,7 @@ def filter_posterior(nets, params, features, actions, key) -> Posterior:
 
     keys = jax.random.split(k_scan, t_len - 1)
     time_major = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731
-    _, rest = jax.lax.scan(step, z2, (time_major(features[:, 1:]), time_major(actions), keys))
+    _, rest = jax.lax.scan(step, z2, (time_major(features[:, 1:]), time_major(actions), keys), unroll=True)
     parts = [jnp.concatenate([f[:, None], time_major(r)], axis=1) for f, r in zip(first, rest)]
     post = Posterior(*parts)
     chex.assert_shape([post.z1, post.q_mean, post.q_std, post.p_mean, post.p_std], (b, t_len, q_mean.shape[-1]))
