@@ -133,6 +133,15 @@ def seeds_curve(run: Path, *more: Path) -> dict:
     return {"steps": steps, "returns": [[c[t] for c in curves] for t in steps], "n_seeds": len(curves)}
 
 
+def on_authors_axis(curve: dict, seed_phase: int) -> dict:
+    """A SLAC curve on the SLAC authors' x axis, which starts after the random-action seed phase (`seed_phase` env
+    steps, e.g. --seed-steps 10000 at action repeat 4: 40,000): its steps less that, those before it dropped."""
+    keep = [i for i, t in enumerate(curve["steps"]) if t >= seed_phase]
+    return {**curve, "steps": [curve["steps"][i] - seed_phase for i in keep],
+            "returns": [curve["returns"][i] for i in keep], "seed_phase_env_steps": seed_phase,
+            "x_axis": "env steps after the seed phase (the SLAC authors' axis)"}
+
+
 @functools.cache
 def _released_tasks() -> dict:
     return json.loads(SLAC_RELEASED.read_text())["tasks"]
@@ -163,6 +172,8 @@ def summarize(rec: dict) -> dict:
             c = seeds_curve(raw / f"{task}-{agent}", *more)
             if more:
                 c["merged_from"] = [str(m.relative_to(RES.parent)) for m in more]
+            if agent == "slac" and task in rec.get("seed_phase", {}):
+                c = on_authors_axis(c, rec["seed_phase"][task])
             last = c["returns"][-1]
             t[agent] = {**c, "last_step": c["steps"][-1], "last_mean": float(np.mean(last)),
                         "last_std": float(np.std(last))}
@@ -200,7 +211,9 @@ def plot(s: dict, png: Path) -> None:
             x, r = np.array(c["steps"]) / 1e3, np.array(c["returns"])
             n = c["n_seeds"]
             seeds = f"{n} seed{'s' if n != 1 else ''}"
-            ax.plot(x, r.mean(1), color=color, label=f"{label}, {seeds}" if key in ("slac", "drq_pses") else label)
+            shifted = f", x less its {c['seed_phase_env_steps'] / 1e3:.0f}K-step seed phase" if "x_axis" in c else ""
+            ax.plot(x, r.mean(1), color=color,
+                    label=f"{label}, {seeds}{shifted}" if key in ("slac", "drq_pses") else label)
             ax.fill_between(x, r.mean(1) - r.std(1), r.mean(1) + r.std(1), color=color, alpha=0.2)
         if "drq_policy" in t:
             p = t["drq_policy"]
