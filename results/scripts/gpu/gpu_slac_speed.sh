@@ -5,8 +5,9 @@
 # /tmp/slac_before) and in this tree, alternating twice so drift shows, and this tree with --precision bfloat16.
 # The order puts the most wanted first, for a call cut short (session 79's was): before 1, after 1, a profile of this
 # tree's pre-training update ($OUT/profile_slac_pretrain_after.json, its kernel table printed), before 2, after 2,
-# bfloat16. Writes $OUT/slac_{before,after}_{1,2}.json and $OUT/slac_after_bf16.json, one printed line each; the
-# consoles go to /tmp/slac_speed_logs (a failing step prints its tail), so $OUT holds at most these six files.
+# the same profile of the before tree (profile_slac_pretrain_before.json: the gaps on one card), bfloat16. Writes
+# $OUT/slac_{before,after}_{1,2}.json and $OUT/slac_after_bf16.json, one printed line each; the consoles go to
+# /tmp/slac_speed_logs (a failing step prints its tail), so $OUT holds at most these seven files.
 # Extra flags go to every benchmark (a CPU dry run: --quick --tiny-net --iters 2 --windows 2 --warmup 1).
 set -eu
 before=$1; shift
@@ -24,16 +25,19 @@ bench() {  # TREE OUT_JSON [flags...]
 r['device_kind'] if 'device_kind' in r else '', r['config']['precision'], 'B', x.get('batch_size'), \
 'ms/update %.3f' % x['ms_per_update'])" "$json"
 }
-profile() {  # the kernels left in this tree's model step (which convolutions still run as FFTs); PROFILE_FLAGS: dry run
-  (PYTHONPATH="$site:$PWD" python -m experiments.profile_update --agent slac --slac-pretrain --batch-size 256 \
-     --updates 20 --out "$out/profile_slac_pretrain_after.json" ${PROFILE_FLAGS:-} > "$logs/profile.log" 2>&1) \
-    && grep -A16 "^profile:" "$logs/profile.log" || tail -5 "$logs/profile.log"
+profile() {  # TREE SIDE: the kernels and gaps of that tree's pre-training update; PROFILE_FLAGS: a dry run's
+  local tree=$1 side=$2
+  (cd "$tree" && PYTHONPATH="$site:$tree" python -m experiments.profile_update --agent slac --slac-pretrain \
+     --batch-size 256 --updates 20 --out "$out/profile_slac_pretrain_$side.json" ${PROFILE_FLAGS:-} \
+     > "$logs/profile_$side.log" 2>&1) \
+    && grep -A16 "^profile:" "$logs/profile_$side.log" || tail -5 "$logs/profile_$side.log"
 }
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || true
 git log -1 --format=%h 2>/dev/null || true
 bench /tmp/slac_before "$out/slac_before_1.json" "$@"
 bench "$PWD" "$out/slac_after_1.json" "$@"
-profile
+profile "$PWD" after
 bench /tmp/slac_before "$out/slac_before_2.json" "$@"
 bench "$PWD" "$out/slac_after_2.json" "$@"
+profile /tmp/slac_before before
 bench "$PWD" "$out/slac_after_bf16.json" --precision bfloat16 "$@"
