@@ -1,6 +1,7 @@
 """SLAC's update before and after a change, from one `results/scripts/gpu/gpu_slac_speed.sh BEFORE` call
 (`experiments.benchmark --agent slac --batch-sizes 256`, before and after alternating twice on one card, then the
-after tree in bfloat16 where that file came back). Writes results/<out>.{json,png}.
+after tree in bfloat16 where that file came back), with the pre-training update's profile of each side where it came
+back (wall, busy, gaps). Writes results/<out>.{json,png}.
 
     python results/scripts/analysis/summarize_slac_speed.py [--raw DIR] [--before REV] [--change TEXT] [--out STEM]
 
@@ -34,6 +35,21 @@ def read(raw: Path, name: str, side: str, n: int, before: str) -> dict:
             "model_gflop_per_update": r["model_flops_per_update"] / 1e9}
 
 
+def profile(raw: Path, side: str) -> dict | None:
+    """The pre-training update's profile of one side (profile_slac_pretrain_<side>.json), where it came back: wall,
+    busy and gap times an update, and the gaps of 1 ms or more (session 80: one ~2.5 ms gap an update)."""
+    f = raw / f"profile_slac_pretrain_{side}.json"
+    if not f.exists():
+        return None
+    d = json.loads(f.read_text())
+    s, big = d["summary"], d["summary"]["gaps"]["buckets"][">=1000us"]
+    return {"commit": (d["git_commit"] or "")[:7], "card": d["card"], "wall_ms_profiled": s["wall_ms_per_update"],
+            "wall_ms_unprofiled": d["wall_ms_per_update_unprofiled"], "busy_ms": s["busy_ms_per_update"],
+            "kernel_ms": s["kernel_time_ms_per_update"], "kernels": s["kernels_per_update"],
+            "gap_ms": s["gaps"]["total_ms_per_update"], "gaps_ge_1ms_per_update": big["count_per_update"],
+            "gaps_ge_1ms_ms": big["ms_per_update"]}
+
+
 def _in_repo(path: Path) -> Path:
     path = path.resolve()
     return path.relative_to(RES.parent) if path.is_relative_to(RES.parent) else path
@@ -64,6 +80,13 @@ def main(argv=None) -> None:
            "timing": "experiments.benchmark: median over 10 windows of 20 updates after 5 warmup calls",
            "raw": str(_in_repo(ns.raw)), "records": recs,
            "speedup_before_over_after": ratios}
+    profiles = {side: p for side in ("before", "after") if (p := profile(ns.raw, side))}
+    if profiles:
+        out["pretrain_profiles"] = profiles
+    for side, p in profiles.items():
+        print(f"profile {side:6s} {p['commit']} pre-training update: {p['wall_ms_unprofiled']:.2f} ms, busy "
+              f"{p['busy_ms']:.2f}, gaps {p['gap_ms']:.2f} ({p['gaps_ge_1ms_per_update']:.2f} an update of >= 1 ms: "
+              f"{p['gaps_ge_1ms_ms']:.2f} ms)")
     if not any(r["precision"] == "bfloat16" for r in recs):
         out["note"] = "no bfloat16 JSON came back from the call (session 79: cut by the session's device time)"
     for r in recs:
