@@ -36,7 +36,8 @@ def read(raw: Path, name: str, side: str, n: int, before: str) -> dict:
 
 
 def profile(raw: Path, side: str) -> dict | None:
-    """The pre-training update's profile of one side (profile_slac_pretrain_<side>.json), where it came back: wall,
+    """The pre-training update's profile of one side (profile_slac_pretrain_<side>.json; after_cbuf: the after tree
+    with conditionals and while loops in XLA's command buffers), where it came back: wall,
     busy and gap times an update, and the gaps of 1 ms or more (session 80: one ~2.5 ms gap an update)."""
     f = raw / f"profile_slac_pretrain_{side}.json"
     if not f.exists():
@@ -80,11 +81,11 @@ def main(argv=None) -> None:
            "timing": "experiments.benchmark: median over 10 windows of 20 updates after 5 warmup calls",
            "raw": str(_in_repo(ns.raw)), "records": recs,
            "speedup_before_over_after": ratios}
-    profiles = {side: p for side in ("before", "after") if (p := profile(ns.raw, side))}
+    profiles = {side: p for side in ("before", "after", "after_cbuf") if (p := profile(ns.raw, side))}
     if profiles:
         out["pretrain_profiles"] = profiles
     for side, p in profiles.items():
-        print(f"profile {side:6s} {p['commit']} pre-training update: {p['wall_ms_unprofiled']:.2f} ms, busy "
+        print(f"profile {side:10s} {p['commit']} pre-training update: {p['wall_ms_unprofiled']:.2f} ms, busy "
               f"{p['busy_ms']:.2f}, gaps {p['gap_ms']:.2f} ({p['gaps_ge_1ms_per_update']:.2f} an update of >= 1 ms: "
               f"{p['gaps_ge_1ms_ms']:.2f} ms)")
     if not any(r["precision"] == "bfloat16" for r in recs):

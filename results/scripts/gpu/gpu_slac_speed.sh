@@ -5,9 +5,10 @@
 # /tmp/slac_before) and in this tree, alternating twice so drift shows, and this tree with --precision bfloat16.
 # The order puts the most wanted first, for a call cut short (session 79's was): before 1, after 1, a profile of this
 # tree's pre-training update ($OUT/profile_slac_pretrain_after.json, its kernel table printed), before 2, after 2,
-# the same profile of the before tree (profile_slac_pretrain_before.json: the gaps on one card), bfloat16. Writes
-# $OUT/slac_{before,after}_{1,2}.json and $OUT/slac_after_bf16.json, one printed line each; the consoles go to
-# /tmp/slac_speed_logs (a failing step prints its tail), so $OUT holds at most these seven files.
+# the same profile of the before tree (profile_slac_pretrain_before.json: the gaps on one card), bfloat16, and the
+# after tree's profile with conditionals and while loops in XLA's command buffers (profile_slac_pretrain_after_cbuf).
+# Writes $OUT/slac_{before,after}_{1,2}.json and $OUT/slac_after_bf16.json, one printed line each; the consoles go to
+# /tmp/slac_speed_logs (a failing step prints its tail), so $OUT holds at most these eight files.
 # Extra flags go to every benchmark (a CPU dry run: --quick --tiny-net --iters 2 --windows 2 --warmup 1).
 set -eu
 before=$1; shift
@@ -41,3 +42,7 @@ bench /tmp/slac_before "$out/slac_before_2.json" "$@"
 bench "$PWD" "$out/slac_after_2.json" "$@"
 profile /tmp/slac_before before
 bench "$PWD" "$out/slac_after_bf16.json" --precision bfloat16 "$@"
+# last: this tree's pre-training update with XLA's command buffers also taking conditionals and while loops (CUDA
+# graph conditional nodes), i.e. whether the pre-training lax.cond's host round trip can go without a code change
+XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE" \
+  profile "$PWD" after_cbuf
