@@ -7,9 +7,10 @@
 #   bash results/scripts/gpu/gpu_baselines.sh wait WAIT_S                                             wait, snapshot
 #   bash results/scripts/gpu/gpu_baselines.sh stop                                                    SIGINT, then kill
 #   bash results/scripts/gpu/gpu_baselines.sh dry [TASK...]                                           the commands only
-# BASELINES picks the chains (default "slac drq_pses"), or PAIRS names agent:task[:seeds] chains
+# BASELINES picks the chains (default "slac drq_pses"), or PAIRS names agent:task[:seeds[:first_seed]] chains
 # ("slac:cartpole_swingup:1 drq_pses:cheetah_run": both on one card, the TASK arguments unread, SEEDS where a chain
-# names none); SLAC_EXTRA adds flags to the SLAC runs (e.g.
+# names none; "slac:cheetah_run:1:0 slac:cheetah_run:1:1": seeds 0 and 1 as two processes, runs named
+# cheetah_run-slac-seed0 and -seed1); SLAC_EXTRA adds flags to the SLAC runs (e.g.
 # "--catchup-updates 20000 --slac-pretrain-updates 20000"), PSES_EXTRA to the DrQ + PSEs runs (e.g.
 # "--pses-embedding critic --no-representation-trunk-grad"; not to the DrQ policy run). Agent drq (PAIRS only, e.g.
 # "drq_pses:cheetah_run drq:cheetah_run") runs DrQ itself alongside as the same-settings reference, DRQ_EXTRA its flags.
@@ -26,16 +27,23 @@ run() {
     > "$DIAG_ROOT/$name.log" 2>&1 < /dev/null
 }
 export -f run
-chain() {  # one detached chain: AGENT TASK STEPS SEEDS POLICY_STEPS
-  local a=$1 t=$2 steps=$3 seeds=$4 psteps=$5
+chain() {  # one detached chain: AGENT TASK STEPS SEEDS POLICY_STEPS [FIRST_SEED]
+  # FIRST_SEED (slac, drq): the chain's seeds start there (--seed) and its run is named <task>-<agent>-seed<N>, so
+  # two chains of one agent and task can share the card
+  local a=$1 t=$2 steps=$3 seeds=$4 psteps=$5 s0=${6:-} name=$2-$1 first=""
+  if [ -n "$s0" ]; then
+    [ "$a" != drq_pses ] || { echo "[baselines] drq_pses takes no first seed (its policy run would be shared)" >&2
+                               return 2; }
+    name=$t-$a-seed$s0 first="--seed $s0"
+  fi
   case $a in
     slac)  # SLAC's batch (docs/SLAC.md)
-      echo "run $t ${t}-slac $steps --agent slac --batch-size 256 --seeds $seeds ${SLAC_EXTRA:-}";;
+      echo "run $t $name $steps --agent slac --batch-size 256 --seeds $seeds $first ${SLAC_EXTRA:-}";;
     drq_pses)
       echo "run $t ${t}-drq_policy $psteps --agent drq && run $t ${t}-drq_pses $steps --agent drq_pses" \
            "--seeds $seeds --pses-policy $DIAG_ROOT/${t}-drq_policy ${PSES_EXTRA:-}";;
     drq)  # DrQ itself in the same settings: the reference DrQ + PSEs is compared with
-      echo "run $t ${t}-drq $steps --agent drq --seeds $seeds ${DRQ_EXTRA:-}";;
+      echo "run $t $name $steps --agent drq --seeds $seeds $first ${DRQ_EXTRA:-}";;
     *) echo "[baselines] unknown agent $a (slac, drq_pses, drq)" >&2; return 2;;
   esac
 }
@@ -43,9 +51,9 @@ chains() {  # the commands, one detached chain a line: PAIRS ("slac:cartpole_swi
   # set, else every BASELINES agent on every TASK
   local steps=$1 seeds=$2 psteps=$3 a t p n; shift 3
   if [ -n "${PAIRS:-}" ]; then
-    for p in $PAIRS; do  # agent:task[:seeds]
-      IFS=: read -r a t n <<< "$p"
-      chain "$a" "$t" "$steps" "${n:-$seeds}" "$psteps" || return 2
+    for p in $PAIRS; do  # agent:task[:seeds[:first_seed]]
+      IFS=: read -r a t n s0 <<< "$p"
+      chain "$a" "$t" "$steps" "${n:-$seeds}" "$psteps" "${s0:-}" || return 2
     done; return 0
   fi
   for t in "$@"; do
