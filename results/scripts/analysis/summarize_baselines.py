@@ -11,7 +11,9 @@ results/learning/baselines_slac_s76.{png,json}; session 78 (H200; SLAC on cartpo
 and DrQ + PSEs in the authors' form on cheetah_run, 3 seeds, at once) -> results/learning/baselines_s78.{png,json}; session 80 (H100; SLAC seeds 1-2 of
 session 78's cartpole_swingup and session 75's cheetah_run configurations, seed 0 merged from those runs) ->
 results/learning/baselines_slac_s80.{png,json}.
-A record's "merge" adds an earlier run's seeds of the same configuration to a run's (its JSON says which). Each JSON
+A record's "merge" adds an earlier run's seeds of the same configuration to a run's (its JSON says which);
+"run_dirs" names a run's folder where it is not <task>-<agent> (gpu_baselines.sh's chains with a first seed:
+<task>-<agent>-seed<N>); "seed_phase" puts a SLAC curve on the SLAC authors' x axis. Each JSON
 names the card, date, the device checkout's commit and the command. Every SLAC panel also draws the SLAC authors'
 own runs to 100K (results/reference/slac_released.json, from slac_reference.py).
 
@@ -169,7 +171,8 @@ def summarize(rec: dict) -> dict:
         t = {}
         for agent in agents:
             more = rec.get("merge", {}).get(task, {}).get(agent, ())
-            c = seeds_curve(raw / f"{task}-{agent}", *more)
+            run = rec.get("run_dirs", {}).get(task, {}).get(agent, f"{task}-{agent}")  # a seed-named chain's
+            c = seeds_curve(raw / run, *more)
             if more:
                 c["merged_from"] = [str(m.relative_to(RES.parent)) for m in more]
             if agent == "slac" and task in rec.get("seed_phase", {}):
