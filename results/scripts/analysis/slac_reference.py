@@ -8,9 +8,11 @@ steps is highest; this script applies that rule, keeps that variance's 10 trials
 results/reference/slac_released.json (sample std, ddof 1, as the notebook's seaborn "sd" band). Only numbers are
 taken from those files.
 
-Reading of the files' x axis: each trial's first row is at 0 env steps with 0 episodes, after the model's
-pre-training, so the axis leaves out the random-action steps collected before it (10,000 agent steps in the
-released `train_eval` defaults) and counts the policy's own steps; this project's env steps count its seed phase.
+Reading of the files' x axis: each trial's rows count 10 episodes every 10,000 env steps from 0, so the axis leaves
+out the random-action steps (10,000 agent steps in the released `train_eval` defaults) and counts the policy's own
+steps; this project's env steps count its seed phase. The files' `OriginalEnvironmentSteps` column is not one the
+released `train_eval` writes, so whether their first row comes before or after the model's pre-training is not on
+record. Besides the picked variance's curve, every variance's 100K mean and std are kept ("100k_by_decoder_var").
 
     git clone https://github.com/alexlee-gk/slac /tmp/slac
     python results/scripts/analysis/slac_reference.py /tmp/slac/data/slac --commit "$(git -C /tmp/slac rev-parse HEAD)"
@@ -69,7 +71,9 @@ def summarize(data: Path) -> dict:
         trials = runs[var]
         by_var = {k: round(means[k], 1) for k in sorted(means, key=float)}
         t = {"action_repeat": repeat, "decoder_var": float(var), "mean_below_500k_by_decoder_var": by_var,
-             "100k": at(trials, 100_000), "500k": at(trials, 500_000)}
+             "100k": at(trials, 100_000), "500k": at(trials, 500_000),
+             "100k_by_decoder_var": {k: {x: at(runs[k], 100_000)[x] for x in ("mean", "std")}
+                                     for k in sorted(runs, key=float)}}
         if task in CURVE_TASKS:
             steps = sorted(s for s in set.intersection(*(set(x) for x in trials.values())) if s <= MAX_STEPS)
             t["curve"] = {"steps": steps, "returns": [[round(trials[k][s], 1) for k in sorted(trials)] for s in steps]}
@@ -91,8 +95,9 @@ def main() -> None:
     doc = {"source": "github.com/alexlee-gk/slac, data/slac/dm_control_<task>_slac.csv (NeurIPS 2020 / arXiv v4 runs)",
            "commit": args.commit, "rule": "per task the decoder variance with the highest mean return over the rows "
            "below 500K env steps (the authors' data/dm_control_plot.ipynb); sample std (ddof 1) over its 10 trials",
-           "x_axis": "env steps of the policy's own collection: the first row (0 env steps, 0 episodes) follows the "
-           "model's pre-training, so the random-action steps before it are not counted",
+           "x_axis": "env steps of the policy's own collection: 10 episodes every 10,000 env steps from 0, so the "
+           "random-action steps are not counted (whether the first row precedes the model's pre-training is not on "
+           "record)",
            "command": "python results/scripts/analysis/slac_reference.py SLAC/data/slac --commit COMMIT",
            "tasks": tasks}
     args.out.parent.mkdir(parents=True, exist_ok=True)

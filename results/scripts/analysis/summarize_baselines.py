@@ -154,7 +154,7 @@ def slac_released(task: str) -> dict:
     published = _released_tasks()[task]
     n = sum(step <= 100_000 for step in published["curve"]["steps"])
     return {"source": str(SLAC_RELEASED.relative_to(RES.parent)),
-            **{k: published[k] for k in ("action_repeat", "decoder_var", "100k")},
+            **{k: published[k] for k in ("action_repeat", "decoder_var", "100k", "100k_by_decoder_var")},
             "curve": {k: v[:n] for k, v in published["curve"].items()}}
 
 
@@ -204,7 +204,7 @@ def summarize(rec: dict) -> dict:
 
 def plot(s: dict, png: Path) -> None:
     n = len(s["tasks"])
-    fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 4.2), squeeze=False)
+    fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 5.6), squeeze=False)
     for ax, (task, t) in zip(axes[0], s["tasks"].items()):
         lines = [x for x in (("slac", t.get("slac_label"), "tab:purple"), ("drq_pses", s["pses_label"], "tab:green"))
                  if x[0] in t] + [("reference", t["reference"]["label"], "tab:gray")]
@@ -230,8 +230,8 @@ def plot(s: dict, png: Path) -> None:
             m, sd = t["slac_published_100k"]
             ax.errorbar([101.5], [m], yerr=[sd], fmt="s", color="tab:purple", capsize=4,
                         label="SLAC published (CURL's Table 1), 100K")
-        ax.set(title=f"{task} (clean background)", xlabel="env steps (K)", ylabel="eval return", xlim=(0, 105))
-        ax.legend(fontsize=7, loc="upper left")
+        ax.set(title=f"{task} (clean background)", xlabel="env steps (K)", ylabel="eval return", xlim=(0, 108))
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))  # below: the curves stay visible
     cut = ", cut by the GPU budget" if s["cut"] else ""
     fig.suptitle(f"Issue 78 learning checks{cut} ({s['card']}, {s['date']})", fontsize=10)
     fig.tight_layout()
@@ -246,6 +246,11 @@ def released_curve(ax, ref: dict) -> None:
     ax.plot(x, m, ":", color="tab:purple", label=f"SLAC authors' runs (10 trials, action repeat "
             f"{ref['action_repeat']:.0f}; 100K: {ref['100k']['mean']:.0f} ± {ref['100k']['std']:.0f})")
     ax.fill_between(x, m - sd, m + sd, color="tab:purple", alpha=0.07)
+    others = {v: r for v, r in ref["100k_by_decoder_var"].items() if float(v) != ref["decoder_var"]}
+    for i, (v, r) in enumerate(others.items()):  # the variances their notebook did not pick, side by side at 100K
+        ax.errorbar([103.5 + 0.9 * i], [r["mean"]], yerr=[r["std"]], fmt="x", color="tab:purple", alpha=0.45,
+                    capsize=2, label="SLAC authors' runs at their other decoder variances "
+                    f"({', '.join(others)}), 100K" if i == 0 else None)
 
 
 def main() -> None:
