@@ -225,7 +225,7 @@ class LearnerConfig:
         if self.slac_image_size < 16 or self.slac_image_size % 16:
             raise ValueError(f"slac_image_size={self.slac_image_size} must be a multiple of 16 (four stride-2 convs)")
         if not self.slac_decoder_std > 0.0:
-            raise ValueError(f"slac_decoder_std={self.slac_decoder_std} must be > 0")
+            raise ValueError(f"slac_decoder_std={self.slac_decoder_std} must be > 0 (--slac-decoder-std)")
 
     def _validate_pses(self) -> None:
         if self.split_embedding:

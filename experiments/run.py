@@ -93,6 +93,10 @@ def _agent_flags(a, d) -> None:
     a("--slac-pretrain-updates", type=int, metavar="N",
       help="slac: the first N updates train the latent model alone (the paper's model pre-training, 100,000 "
            "steps; with --catchup-updates N or more it all happens after the seed phase). Default 0: none")
+    a("--slac-decoder-std", type=float, metavar="STD",
+      help="slac: the std of the decoder's Gaussian pixel likelihood (default sqrt(0.1) = 0.316, variance 0.1, "
+           "the paper's; the SLAC authors' released runs also used variances 0.004 / 0.01 / 0.04 / 0.4, i.e. "
+           "std 0.063 / 0.1 / 0.2 / 0.632: docs/SLAC.md)")
     a("--init-encoder", metavar="RUN_OR_CHECKPOINT",
       help="initialise the conv trunk from another run (transfer, e.g. a walker_walk run for walker_run)")
     a("--freeze-conv", dest="freeze_conv", action="store_true", help="keep the conv trunk fixed (with --init-encoder)")

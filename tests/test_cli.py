@@ -38,3 +38,14 @@ def test_a_flag_overrides_the_agent_presets_own_value():
     assert (slac.init_temperature, slac.alpha_lr) == (1.0, 3e-4)
     lc = run.config_from_args({"agent": "slac", "init_temperature": 0.1, "alpha_lr": 1e-4}).learner
     assert (lc.agent, lc.init_temperature, lc.alpha_lr, lc.critic_tau) == ("slac", 0.1, 1e-4, slac.critic_tau)
+
+
+def test_slac_decoder_std_is_a_flag_and_a_bad_one_is_refused_naming_it(capsys):
+    """--slac-decoder-std sets the decoder's likelihood std (the SLAC authors swept its variance: 0.04 is std 0.2);
+    0 is refused in one line naming the flag, before anything is written."""
+    lc = run.config_from_args({"agent": "slac", "slac_decoder_std": 0.2}).learner
+    assert (lc.agent, lc.slac_decoder_std) == ("slac", 0.2)
+    assert run.config_from_args({"agent": "slac"}).learner.slac_decoder_std == 0.1 ** 0.5
+    assert run.main(["--agent", "slac", "--slac-decoder-std", "0", "--log-dir", "/nonexistent/never"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--slac-decoder-std" in err[0] and "must be > 0" in err[0]
