@@ -5,7 +5,8 @@ Both modules present the interface the loop calls (ambs_jax.steps, ambs_jax.trai
     create(cfg, obs_shape, action_dim, key) -> TrainState
     sample_batch(state, buffer, key, batch_size) -> the update's batch, from the device replay
     example_batch(cfg, obs_shape, action_dim, batch_size) -> a batch of zeros of the right structure
-    _update(state, batch, schedule_step, due) -> (state, metrics);  due_for(cfg, schedule, step) -> its static `due`
+    _update(state, batch, schedule_step, due) -> (state, metrics)
+    due_for(cfg, schedule, step, updates_done=None) -> its static `due` (SLAC's reads the updates done so far)
     init_history(state, obs) / push_history(state, history, action, obs) -> what `act` reads (AMBS: obs itself)
     act(state, history, key, deterministic=False) -> actions
 `cfg.agent` is static (a TrainState's cfg is not a pytree leaf), so the choice is made at trace time.

@@ -426,9 +426,10 @@ def due_at(cfg: LearnerConfig, schedule_step: int) -> tuple[bool, bool]:
     return step % cfg.actor_update_every == 0, step % cfg.target_update_every == 0
 
 
-def due_for(cfg: LearnerConfig, schedule: str, schedule_step: int):
+def due_for(cfg: LearnerConfig, schedule: str, schedule_step: int, updates_done: int | None = None):
     """The static `due` argument of `update` at `schedule_step` under `schedule` (one of SCHEDULES): "cond" ->
-    None (one program, a lax.cond on the traced step), "mask" -> "mask", "host" -> `due_at(cfg, schedule_step)`."""
+    None (one program, a lax.cond on the traced step), "mask" -> "mask", "host" -> `due_at(cfg, schedule_step)`.
+    `updates_done` (the updates so far, which SLAC's pre-training switch reads) is not read here."""
     if schedule not in SCHEDULES:
         raise ValueError(f"unknown update schedule {schedule!r}; valid: {', '.join(SCHEDULES)}")
     if schedule == "host":

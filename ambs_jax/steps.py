@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ambs_jax import agents
 from ambs_jax.config import UPDATE_SCHEDULES
@@ -95,14 +96,20 @@ def _jitted_step(placement, seed_update: str):
 def make_step_fn(placement, seed_update: str, schedule: str = "auto", pse=None):
     """step(states, buffers, accs, schedule_step: int, batch_size) -> (states, accs): one update of every seed, the
     every-k actor / target schedule at the agent step `schedule_step` compiled as `schedule` (UPDATE_SCHEDULES;
-    "host": the host picks the variant, learner.due_for). `pse`: drq_pses's trajectory pairs (a pses.PSEData,
+    "host": the host picks the variant, learner.due_for; it counts the updates, which SLAC's pre-training switch
+    reads, from the states' step at the first call). `pse`: drq_pses's trajectory pairs (a pses.PSEData,
     replicated on the placement's devices), given to every update; None for every other agent."""
     jitted, schedule = _jitted_step(placement, seed_update), resolve_update_schedule(schedule)
     extra = {} if pse is None else {"pse": pse}  # no pse: the call (and its compiled program) exactly as before
+    done = []  # the updates so far (every seed's state.step), read from the states once, then counted here
 
     def step(states, buffers, accs, schedule_step: int, batch_size: int):
-        due = agents.of(states).due_for(states.cfg, schedule, schedule_step)
-        return jitted(states, buffers, accs, jnp.int32(schedule_step), batch_size=batch_size, due=due, **extra)
+        if not done:
+            done.append(int(np.asarray(jax.device_get(states.step)).ravel()[0]))
+        due = agents.of(states).due_for(states.cfg, schedule, schedule_step, updates_done=done[0])
+        out = jitted(states, buffers, accs, jnp.int32(schedule_step), batch_size=batch_size, due=due, **extra)
+        done[0] += 1
+        return out
 
     return step
 

@@ -267,7 +267,7 @@ def _updates(state, batch, n: int, schedule: str = "cond"):
     """n updates, blocked at the end; under "host" each update's variant is the host's choice for its step."""
     m, step, mod = None, int(state.step), agents.of(state)
     for i in range(n):
-        due = mod.due_for(state.cfg, schedule, step + i)
+        due = mod.due_for(state.cfg, schedule, step + i, updates_done=step + i)
         state, m = mod.update(state, batch, due=due)
     jax.block_until_ready((state, m))
     return state

@@ -49,10 +49,11 @@ def _task_flags(a, d) -> None:
       help="how several seeds' updates share one call: unroll (default; each seed runs one-seed kernels) or "
            "vmap (one batched graph with grouped convolutions: slower, see results/README.md)")
     a("--update-schedule", choices=list(UPDATE_SCHEDULES),
-      help="how the update's every-2nd actor / target step is compiled: auto (default: host on a GPU, cond "
-           "elsewhere), host (two compiled variants, the host picks by the agent step: no device-to-host wait "
-           "inside an update), cond (one lax.cond), mask (both branches computed, one selected); the same numbers "
-           "each way (docs/PERFORMANCE.md has the timings)")
+      help="how the update's every-2nd actor / target step (slac: its --slac-pretrain-updates switch) is "
+           "compiled: auto (default: host on a GPU, cond elsewhere), host (two compiled variants, the host picks "
+           "by the agent step, slac's by the update count: no device-to-host wait inside an update), cond (one "
+           "lax.cond), mask (both branches computed, one selected); the same numbers each way "
+           "(docs/PERFORMANCE.md has the timings)")
     a("--env-backend", choices=ENV_BACKENDS,
       help="dmc (default: dm-control physics + OpenGL, the paper's pictures) or mjx (MJX / Warp physics + Warp ray "
            "tracing, every world on the device, frames straight into the device replay; clean or --background video; "

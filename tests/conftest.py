@@ -62,6 +62,21 @@ def restore_latest(run_dir, state_like, replay_like=None):
         ck.close()
 
 
+def assert_equal_but_rounding(a, b):
+    """Equal leaves, up to XLA's rounding at the suite's optimisation level 1: two programs of one schedule (cond,
+    host variants, mask) are bit-equal at the default level but round a handful of elements 1 ulp apart at level 1
+    (one of 8.9 million after test_schedule's training run), which Adam can carry forward over later updates. A
+    wrong schedule moves every parameter."""
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    unequal = total = 0
+    for x, y in zip(la, lb):
+        x, y = np.asarray(x), np.asarray(y)
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-6)
+        unequal, total = unequal + int(np.sum(x != y)), total + x.size
+    assert unequal <= 1e-5 * total, (unequal, total)
+
+
 @pytest.fixture
 def tiny_cfg():
     return tiny_config()

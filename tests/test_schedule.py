@@ -5,14 +5,17 @@ Also the flat optimisers (LearnerConfig.flat_optimizers): the same maths to floa
 """
 from __future__ import annotations
 
+import types
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from ambs_jax import learner, steps, training
 from ambs_jax.config import RunConfig
 from ambs_jax.logging import read_csv
-from tests.conftest import restore_latest, state_template, synthetic_batch, tiny_config
+from tests.conftest import assert_equal_but_rounding, restore_latest, state_template, synthetic_batch, tiny_config
 
 
 def _run_updates(cfg, due_of, n=20, schedule_step=None):
@@ -73,23 +76,9 @@ def test_bad_schedule_names_the_flag():
                         due="sometimes")
 
 
-def _assert_equal_but_rounding(a, b):
-    """Equal leaves, up to XLA's rounding at the suite's optimisation level 1: the two programs of a schedule are
-    bit-equal at the default level but round a handful of elements 1 ulp apart at level 1 (one of 8.9 million after
-    the run below), which Adam can carry forward over later updates. A wrong schedule moves every parameter."""
-    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
-    assert len(la) == len(lb)
-    unequal = total = 0
-    for x, y in zip(la, lb):
-        x, y = np.asarray(x), np.asarray(y)
-        np.testing.assert_allclose(x, y, rtol=0, atol=1e-6)
-        unequal, total = unequal + int(np.sum(x != y)), total + x.size
-    assert unequal <= 1e-5 * total, (unequal, total)
-
-
 def test_a_training_run_under_the_host_schedule_equals_the_cond_one(tmp_path):
     """The loop picks the variant by the agent step (catch-up updates included, all at one step): its logs and
-    final parameters equal the cond schedule's (to level 1's rounding: see _assert_equal_but_rounding)."""
+    final parameters equal the cond schedule's (to level 1's rounding: see conftest.assert_equal_but_rounding)."""
     base = dict(task="synthetic", seed=0, env_steps=120, seed_steps=20, catchup_updates=5, batch_size=8,
                 eval_every=0, eval_episodes=1, checkpoint_every=0, log_dir=str(tmp_path), episode_agent_steps=20,
                 capacity=60, video=False, learner=tiny_config())
@@ -104,7 +93,7 @@ def test_a_training_run_under_the_host_schedule_equals_the_cond_one(tmp_path):
         np.testing.assert_allclose(logs["cond"][col], logs["host"][col], rtol=1e-6, err_msg=col)
     finals = {k: restore_latest(d, state_template(tiny_config()))[1] for k, d in dirs.items()}
     assert int(finals["host"].step) == sum(logs["host"]["n_updates"]) > 5  # the catch-up's 5, then one a step
-    _assert_equal_but_rounding(finals["cond"], finals["host"])
+    assert_equal_but_rounding(finals["cond"], finals["host"])
 
 
 def test_flat_optimizers_are_the_per_array_ones_to_float32_rounding():
@@ -126,3 +115,24 @@ def test_flat_optimizers_are_the_per_array_ones_to_float32_rounding():
             np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=1e-3, atol=1e-6, err_msg=k)
     # per array: moments per parameter array; flat: one vector for the whole encoder + Q heads
     assert len(jax.tree_util.tree_leaves(flat.critic_opt)) < len(jax.tree_util.tree_leaves(ref.critic_opt)) / 5
+
+
+def test_the_loops_step_counts_updates_from_the_states_step(monkeypatch):
+    """steps.make_step_fn gives due_for the updates done so far: the states' step, read once at the first call
+    (a fresh or a restored run), then counted on the host; the agent step is passed beside it unchanged."""
+    seen = []
+
+    class Module:
+        @staticmethod
+        def due_for(cfg, schedule, schedule_step, updates_done=None):
+            seen.append((schedule, schedule_step, updates_done))
+            return None
+
+    monkeypatch.setattr(steps, "_jitted_step", lambda placement, seed_update: (
+        lambda st, bu, ac, sc, batch_size, due: (st, ac)))
+    monkeypatch.setattr(steps.agents, "of", lambda states: Module)
+    states = types.SimpleNamespace(step=jnp.array([7, 7], jnp.int32), cfg=None)
+    fn = steps.make_step_fn(None, "unroll", "host")
+    for agent_step in (40, 40, 41):
+        fn(states, None, None, agent_step, batch_size=2)
+    assert seen == [("host", 40, 7), ("host", 40, 8), ("host", 41, 9)]

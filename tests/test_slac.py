@@ -6,6 +6,7 @@ import json
 import math
 import re
 import types
+from functools import partial
 
 import chex
 import flax.linen as nn
@@ -217,13 +218,57 @@ def test_the_update_has_no_loop_on_the_gpu(tiny):
     """The filter's 8-step scan is unrolled, so the update lowered for CUDA (exported here on the CPU) has no while
     loop: each iteration of one made the host read its predicate back (the SLAC profile's ~2.5 ms gap an update,
     before a `loop_compare` kernel). The rolled scan gave three: the model loss's filter, its gradient, the
-    latents' filter. The pre-training switch stays the one conditional."""
+    latents' filter. The pre-training switch is a conditional only under the cond schedule (due None); the host's
+    two variants (due True / False) and the mask have none."""
     cfg, s = tiny
-    for pretrain, conds in ((0, 0), (2, 1)):
+    for pretrain, due, conds in ((0, None, 0), (2, None, 1), (2, True, 0), (2, False, 0), (2, "mask", 0)):
         s2 = s.replace(cfg=dataclasses.replace(cfg, slac_pretrain_updates=pretrain))
-        text = jax.export.export(jax.jit(slac._update), platforms=["cuda"])(s2, windows()).mlir_module()
-        assert text.count("stablehlo.while") == 0, pretrain
-        assert text.count("stablehlo.case") == conds, pretrain
+        fn = jax.jit(partial(slac._update, due=due))
+        text = jax.export.export(fn, platforms=["cuda"])(s2, windows()).mlir_module()
+        assert text.count("stablehlo.while") == 0, (pretrain, due)
+        assert text.count("stablehlo.case") == conds, (pretrain, due)
+
+
+def test_due_for_schedules_only_the_pretraining_switch():
+    """slac.due_for: no pre-training -> one program (None) under every schedule; with it, cond -> None, mask ->
+    "mask", host -> whether the updates done so far have finished the pre-training (plain bools: static)."""
+    cfg = agent_config("slac", **TINY)
+    assert [slac.due_for(cfg, x, 5) for x in learner.SCHEDULES] == [None] * 3
+    pre = dataclasses.replace(cfg, slac_pretrain_updates=3)
+    assert slac.due_for(pre, "cond", 5) is None and slac.due_for(pre, "mask", 5) == "mask"
+    assert [slac.due_for(pre, "host", 40, updates_done=n) for n in range(5)] == [False] * 3 + [True] * 2
+    assert all(type(slac.due_for(pre, "host", 0, updates_done=n)) is bool for n in (0, 9))
+    with pytest.raises(ValueError, match="updates_done"):
+        slac.due_for(pre, "host", 40)  # the agent step is not the update count
+    with pytest.raises(ValueError, match="unknown update schedule 'auto'"):
+        slac.due_for(cfg, "auto", 0)
+    with pytest.raises(ValueError, match="due="):
+        slac._update(slac.create(cfg, OBS, A, jax.random.PRNGKey(0)), windows(), due="sometimes")
+
+
+def test_the_pretraining_schedules_give_equal_updates(tiny):
+    """2 pre-training updates then 2 full ones, the switch compiled three ways: cond (a lax.cond on state.step),
+    the host's two variants, the mask. The host's equal the cond's to the bit; the mask's too but for two
+    optimiser moments 1 ulp apart (XLA fuses the selected Adam step differently, at level 2 as at the suite's 1)."""
+    cfg, s0 = tiny
+    cfg = dataclasses.replace(cfg, slac_pretrain_updates=2)
+    runs = {}
+    for name, due_of in (("cond", lambda i: None), ("host", lambda i: slac.due_at(cfg, i)),
+                         ("mask", lambda i: "mask")):
+        s, ms = jax.tree_util.tree_map(jnp.copy, s0).replace(cfg=cfg), []
+        for i in range(4):
+            s, m = slac.update(s, windows(seed=i), due=due_of(i))
+            ms.append(m)
+        runs[name] = (host(s), host(ms))
+    assert [float(m["model_pretraining"]) for m in runs["cond"][1]] == [1.0, 1.0, 0.0, 0.0]
+    assert same(runs["cond"], runs["host"])
+    unequal = 0
+    for x, y in zip(jax.tree_util.tree_leaves(runs["cond"]), jax.tree_util.tree_leaves(runs["mask"])):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-7)
+        unequal += int(np.sum(x != y))
+    assert unequal <= 4
+    assert same((runs["cond"][0].model, runs["cond"][0].critic, runs["cond"][0].actor),
+                (runs["mask"][0].model, runs["mask"][0].critic, runs["mask"][0].actor))
 
 
 def test_act_reads_the_history_and_the_history_rolls(tiny):
@@ -472,14 +517,17 @@ def test_windows_match_a_brute_force_reference(stride):
 # end to end (slow: a training run, the benchmark)
 # ----------------------------------------------------------------------------------------------------------
 def test_slac_training_run_end_to_end(tmp_path):
-    lc = agent_config("slac", **TINY)
+    """A run under the host schedule with 25 pre-training updates: the catch-up's 20 at agent step 20, then 5 of
+    the per-step ones (the loop counts updates, not agent steps, for SLAC's switch)."""
+    lc = agent_config("slac", slac_pretrain_updates=25, **TINY)
     cfg = RunConfig(task="synthetic", seed=0, env_steps=120, seed_steps=20, batch_size=4, eval_every=40,
                     eval_episodes=1, checkpoint_every=80, log_dir=str(tmp_path), run_name="slac",
                     episode_agent_steps=20, capacity=60, video=False, learner=lc)
-    d = training.train(cfg, progress=False, quiet=True)
+    d = training.train(cfg, progress=False, quiet=True, update_schedule="host")
     train = read_csv(d / "train.csv")
     np.testing.assert_array_equal(train["env_step"], [40, 80, 120])
     assert train["n_updates"][0] == 0 and train["n_updates"][1] == 20 + 19  # catch-up 20 at step 20, then 1 a step
+    np.testing.assert_allclose(train["model_pretraining"][1:], [25 / 39, 0.0], rtol=1e-6)
     for col in ("model_loss", "kl_z1", "critic_loss", "actor_loss", "alpha"):
         assert np.all(np.isfinite(train[col][1:])), col
     assert list(read_csv(d / "eval.csv")["env_step"]) == [0, 40, 80, 120]

@@ -30,12 +30,13 @@ import optax
 from flax import struct
 
 from ambs_jax import losses, replay
-from ambs_jax.config import LearnerConfig
+from ambs_jax.config import UPDATE_SCHEDULES, LearnerConfig
 from ambs_jax.slac import elbo
 from ambs_jax.slac.model import MODEL_PARTS, Networks, make_networks
 from ambs_jax.types import Sequences
 
 Params = Any
+SCHEDULES = UPDATE_SCHEDULES[1:]  # cond, host, mask: as ambs_jax.learner.SCHEDULES
 
 
 def _adam(lr, cfg, b1=None):
@@ -252,12 +253,39 @@ def _model_only(state: TrainState, frames, batch: Sequences, keys) -> tuple[Trai
                    "model_pretraining": jnp.float32(1.0)}
 
 
-def _update(state: TrainState, batch: Sequences, schedule_step=None, due=None, pse=None):
-    """The update, un-jitted. `schedule_step`, `due` and `pse` (drq_pses's pairs) are accepted for the loop's
-    interface and not read: every stage runs every update (the paper's target update period 1, one actor step per
-    critic step), except that the first `cfg.slac_pretrain_updates` updates (counted by state.step) train the
-    model alone (a lax.cond; with 0, the default, the program has no cond)."""
+def _masked_pretraining(state: TrainState, frames, batch: Sequences, keys):
+    """The actor-critic always computed, its result kept only after pre-training (jnp.where): no branch."""
+    pre = state.step < state.cfg.slac_pretrain_updates
+    new, m_new = _actor_critic(state, frames, batch, keys)
+    old, m_old = _model_only(state, frames, batch, keys)
+    pick = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(pre, x, y), a, b)  # noqa: E731
+    return pick(old, new), pick(m_old, m_new)
+
+
+def _rest(due, state: TrainState, frames, batch: Sequences, keys):
+    """The update after its model step. `due` (static): True = the actor-critic, False = nothing (pre-training),
+    both as the host chose (`due_at`); "mask"; None = a lax.cond on state.step. Without pre-training every `due`
+    is the actor-critic: the program has no branch."""
     cfg = state.cfg
+    if due is True or not cfg.slac_pretrain_updates:
+        return _actor_critic(state, frames, batch, keys)
+    if due is False:
+        return _model_only(state, frames, batch, keys)
+    if due == "mask":
+        return _masked_pretraining(state, frames, batch, keys)
+    return jax.lax.cond(state.step < cfg.slac_pretrain_updates, _model_only, _actor_critic, state, frames, batch,
+                        keys)
+
+
+def _update(state: TrainState, batch: Sequences, schedule_step=None, due=None, pse=None):
+    """The update, un-jitted. `schedule_step` and `pse` (drq_pses's pairs) are accepted for the loop's interface
+    and not read: every stage runs every update (the paper's target update period 1, one actor step per critic
+    step), except that the first `cfg.slac_pretrain_updates` updates (counted by state.step) train the model alone.
+    How that switch compiles is `due` (static; `due_for`): None a lax.cond, "mask", or the host's choice (a bool:
+    the actor-critic runs); with no pre-training the program has no switch whatever `due` is."""
+    cfg = state.cfg
+    if due not in (None, True, False, "mask"):
+        raise ValueError(f"due={due!r}: None, True, False or 'mask' (slac.learner.due_for)")
     b, L = batch.reward.shape
     chex.assert_shape(batch.frames, (b, L + 1, None, None, 3))
     chex.assert_shape(batch.action, (b, L, state.action_dim))
@@ -265,11 +293,7 @@ def _update(state: TrainState, batch: Sequences, schedule_step=None, due=None, p
     rng, k_model, *keys = jax.random.split(state.rng, 5)
     frames = model_frames(batch.frames, cfg.slac_image_size)
     state, m_metrics = model_step(state, frames, batch, k_model)
-    if cfg.slac_pretrain_updates:
-        state, ac_metrics = jax.lax.cond(state.step < cfg.slac_pretrain_updates, _model_only, _actor_critic,
-                                         state, frames, batch, tuple(keys))
-    else:
-        state, ac_metrics = _actor_critic(state, frames, batch, tuple(keys))
+    state, ac_metrics = _rest(due, state, frames, batch, tuple(keys))
     metrics = {**m_metrics, **ac_metrics, "alpha": jnp.exp(state.log_alpha), "batch_reward": jnp.mean(batch.reward)}
     return state.replace(step=state.step + 1, rng=rng), metrics
 
@@ -284,9 +308,27 @@ def update(state: TrainState, batch: Sequences, schedule_step=None, due=None, ps
     return jitted_update(state, batch, schedule_step, due=due, pse=pse)
 
 
-def due_for(cfg: LearnerConfig, schedule: str, schedule_step: int):
-    """Every stage runs every update, so every schedule is one program: `_update` does not read `due`."""
-    return None
+def due_at(cfg: LearnerConfig, updates_done: int) -> bool:
+    """Whether the update after `updates_done` updates runs the actor-critic (the host's static `due`): False for
+    the first `slac_pretrain_updates`, the model's pre-training."""
+    return int(updates_done) >= cfg.slac_pretrain_updates
+
+
+def due_for(cfg: LearnerConfig, schedule: str, schedule_step: int, updates_done: int | None = None):
+    """The static `due` of `update` under `schedule` (learner.SCHEDULES). Only the pre-training switch is
+    scheduled: with `slac_pretrain_updates` 0 every schedule is one program (None). Otherwise "cond" -> None (a
+    lax.cond on state.step: on a GPU the host reads its predicate back inside every update), "mask" -> "mask",
+    "host" -> `due_at(cfg, updates_done)`, the updates done so far (state.step, which the host counts;
+    `schedule_step`, the agent step, is not it: the pre-training updates are the catch-up's, all at one agent step)."""
+    if schedule not in SCHEDULES:
+        raise ValueError(f"unknown update schedule {schedule!r}; valid: {', '.join(SCHEDULES)}")
+    if not cfg.slac_pretrain_updates:
+        return None
+    if schedule == "host":
+        if updates_done is None:
+            raise ValueError("slac.learner.due_for: the host schedule with pre-training needs updates_done")
+        return due_at(cfg, updates_done)
+    return None if schedule == "cond" else "mask"
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ RES = Path(__file__).resolve().parents[2]
 RAW = RES / "raw" / "h200_20261225_s79_slac_speed"
 BEFORE = "525588e"
 CHANGE = "the two whole-input layers as matmuls"
+PROFILE_SIDES = ("before", "after_cond", "after", "after_cbuf")
 
 
 def read(raw: Path, name: str, side: str, n: int, before: str) -> dict:
@@ -36,15 +37,17 @@ def read(raw: Path, name: str, side: str, n: int, before: str) -> dict:
 
 
 def profile(raw: Path, side: str) -> dict | None:
-    """The pre-training update's profile of one side (profile_slac_pretrain_<side>.json; after_cbuf: the after tree
-    with conditionals and while loops in XLA's command buffers), where it came back: wall,
-    busy and gap times an update, and the gaps of 1 ms or more (session 80: one ~2.5 ms gap an update)."""
+    """The pre-training update's profile of one side (profile_slac_pretrain_<side>.json; after_cond: the after tree
+    with the pre-training switch a lax.cond; after_cbuf, session 80's: with conditionals and while loops in XLA's
+    command buffers), where it came back: wall, busy and gap times an update, and the gaps of 1 ms or more (session
+    80: one ~2.5 ms gap an update)."""
     f = raw / f"profile_slac_pretrain_{side}.json"
     if not f.exists():
         return None
     d = json.loads(f.read_text())
     s, big = d["summary"], d["summary"]["gaps"]["buckets"][">=1000us"]
-    return {"commit": (d["git_commit"] or "")[:7], "card": d["card"], "wall_ms_profiled": s["wall_ms_per_update"],
+    return {"commit": (d["git_commit"] or "")[:7], "card": d["card"], "schedule": d.get("schedule", "cond"),
+            "wall_ms_profiled": s["wall_ms_per_update"],
             "wall_ms_unprofiled": d["wall_ms_per_update_unprofiled"], "busy_ms": s["busy_ms_per_update"],
             "kernel_ms": s["kernel_time_ms_per_update"], "kernels": s["kernels_per_update"],
             "gap_ms": s["gaps"]["total_ms_per_update"], "gaps_ge_1ms_per_update": big["count_per_update"],
@@ -81,7 +84,7 @@ def main(argv=None) -> None:
            "timing": "experiments.benchmark: median over 10 windows of 20 updates after 5 warmup calls",
            "raw": str(_in_repo(ns.raw)), "records": recs,
            "speedup_before_over_after": ratios}
-    profiles = {side: p for side in ("before", "after", "after_cbuf") if (p := profile(ns.raw, side))}
+    profiles = {side: p for side in PROFILE_SIDES if (p := profile(ns.raw, side))}
     if profiles:
         out["pretrain_profiles"] = profiles
     for side, p in profiles.items():
@@ -101,7 +104,12 @@ def main(argv=None) -> None:
 
 
 def plot(out: dict, png: Path) -> None:
-    fig, ax = plt.subplots(figsize=(5.6, 3.4))
+    profiles = out.get("pretrain_profiles", {})
+    if profiles:
+        fig, (ax, bx) = plt.subplots(1, 2, figsize=(9.6, 3.6), gridspec_kw={"width_ratios": [5, 3]})
+        plot_profiles(profiles, bx)
+    else:
+        fig, ax = plt.subplots(figsize=(5.6, 3.4))
     labels = []
     for i, r in enumerate(out["records"]):
         before, bf16 = r["side"] == "before", r["precision"] == "bfloat16"
@@ -120,6 +128,25 @@ def plot(out: dict, png: Path) -> None:
     ax.legend(fontsize=8, loc="upper center", ncol=3)
     fig.tight_layout()
     fig.savefig(png, dpi=120)
+
+
+
+def plot_profiles(profiles: dict, ax) -> None:
+    """The pre-training update per profiled side: unprofiled wall ms, the GPU's busy ms inside it."""
+    sides = list(profiles)
+    for i, side in enumerate(sides):
+        p = profiles[side]
+        ax.bar(i, p["wall_ms_unprofiled"], width=0.6, color="tab:gray" if side == "before" else "tab:blue",
+               label="wall (unprofiled)" if i == 0 else None)
+        ax.bar(i, p["busy_ms"], width=0.3, color="tab:green", label="GPU busy (profiled)" if i == 0 else None)
+        ax.text(i, p["wall_ms_unprofiled"] + 0.1, f"{p['wall_ms_unprofiled']:.2f}", ha="center", fontsize=8)
+    ax.set_xticks(range(len(sides)), [f"{s}\n{profiles[s]['commit']}, {profiles[s]['schedule']}" for s in sides],
+                  fontsize=7)
+    ax.set_xlim(-0.6, max(len(sides), 3) - 0.4)
+    ax.set_ylim(0, 1.3 * max(p["wall_ms_unprofiled"] for p in profiles.values()))
+    ax.set_ylabel("ms per pre-training update")
+    ax.set_title("model pre-training update (profile_update)", fontsize=9)
+    ax.legend(fontsize=7, loc="upper center", ncol=2)
 
 
 if __name__ == "__main__":

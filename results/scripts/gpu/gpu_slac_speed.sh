@@ -4,9 +4,11 @@
 # Times `experiments.benchmark --agent slac --batch-sizes 256` at BEFORE_COMMIT (a `git archive` of it under
 # /tmp/slac_before) and in this tree, alternating twice so drift shows, and this tree with --precision bfloat16.
 # The order puts the most wanted first, for a call cut short (session 79's was): before 1, after 1, a profile of this
-# tree's pre-training update ($OUT/profile_slac_pretrain_after.json, its kernel table printed), before 2, after 2,
-# the same profile of the before tree (profile_slac_pretrain_before.json: the gaps on one card), bfloat16, and the
-# after tree's profile with conditionals and while loops in XLA's command buffers (profile_slac_pretrain_after_cbuf).
+# tree's pre-training update as the loop runs it on a GPU (--schedule host: $OUT/profile_slac_pretrain_after.json,
+# its kernel table printed), before 2, after 2, the same profile of the before tree (profile_slac_pretrain_before.json;
+# a tree before the host-chosen pre-training switch compiles it as a lax.cond whatever the schedule), bfloat16, and
+# this tree's profile under --schedule cond (profile_slac_pretrain_after_cond.json: the lax.cond kept, so the two
+# after profiles part the switch's share from the rest of the change).
 # Writes $OUT/slac_{before,after}_{1,2}.json and $OUT/slac_after_bf16.json, one printed line each; the consoles go to
 # /tmp/slac_speed_logs (a failing step prints its tail), so $OUT holds at most these eight files.
 # Extra flags go to every benchmark (a CPU dry run: --quick --tiny-net --iters 2 --windows 2 --warmup 1).
@@ -26,10 +28,10 @@ bench() {  # TREE OUT_JSON [flags...]
 r['device_kind'] if 'device_kind' in r else '', r['config']['precision'], 'B', x.get('batch_size'), \
 'ms/update %.3f' % x['ms_per_update'])" "$json"
 }
-profile() {  # TREE SIDE: the kernels and gaps of that tree's pre-training update; PROFILE_FLAGS: a dry run's
-  local tree=$1 side=$2
+profile() {  # TREE SIDE SCHEDULE: the kernels and gaps of that tree's pre-training update; PROFILE_FLAGS: a dry run's
+  local tree=$1 side=$2 schedule=$3
   (cd "$tree" && PYTHONPATH="$site:$tree" python -m experiments.profile_update --agent slac --slac-pretrain \
-     --batch-size 256 --updates 20 --out "$out/profile_slac_pretrain_$side.json" ${PROFILE_FLAGS:-} \
+     --schedule "$schedule" --batch-size 256 --updates 20 --out "$out/profile_slac_pretrain_$side.json" ${PROFILE_FLAGS:-} \
      > "$logs/profile_$side.log" 2>&1) \
     && grep -A16 "^profile:" "$logs/profile_$side.log" || tail -5 "$logs/profile_$side.log"
 }
@@ -37,12 +39,10 @@ nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || true
 git log -1 --format=%h 2>/dev/null || true
 bench /tmp/slac_before "$out/slac_before_1.json" "$@"
 bench "$PWD" "$out/slac_after_1.json" "$@"
-profile "$PWD" after
+profile "$PWD" after host
 bench /tmp/slac_before "$out/slac_before_2.json" "$@"
 bench "$PWD" "$out/slac_after_2.json" "$@"
-profile /tmp/slac_before before
+profile /tmp/slac_before before host
 bench "$PWD" "$out/slac_after_bf16.json" --precision bfloat16 "$@"
-# last: this tree's pre-training update with XLA's command buffers also taking conditionals and while loops (CUDA
-# graph conditional nodes), i.e. whether the pre-training lax.cond's host round trip can go without a code change
-XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE" \
-  profile "$PWD" after_cbuf
+# last: this tree's pre-training update with the switch a lax.cond (the host round trip kept)
+profile "$PWD" after_cond cond
