@@ -114,6 +114,9 @@ DRQ_PUBLISHED_100K = {"cartpole_swingup": (759, 92), "cheetah_run": (344, 67)}  
 SLAC_PUBLISHED_100K = {"cheetah_run": (319, 56)}
 # the SLAC authors' own runs (NeurIPS 2020 / arXiv v4 result files; slac_reference.py): 10 trials, their curve
 SLAC_RELEASED = RES / "reference" / "slac_released.json"
+# the random-action agent steps before the authors' training (their train_eval's initial_collect_steps default);
+# whether their files' x axis counts them is not on record (docs/SLAC.md), so the figures draw both readings
+RANDOM_AGENT_STEPS = 10_000
 # this project's earlier runs, same settings (the AMBS paper's optimiser, batch 128), for the same env steps
 REFERENCES = {
     "cartpole_swingup": ("AMBS (3 seeds, session 15)", RES / "learning" / "cartpole_swingup_ambs_f32_3seeds_100k"),
@@ -150,12 +153,21 @@ def _released_tasks() -> dict:
 
 
 def slac_released(task: str) -> dict:
-    """The SLAC authors' runs of `task` (slac_released.json), their curve cut to 100K (the file has 500K)."""
+    """The SLAC authors' runs of `task` (slac_released.json), their curve cut to 100K (the file has 500K), and
+    what they read at 100K of all env steps if their x axis leaves out their random-action phase (RANDOM_AGENT_STEPS
+    at their action repeat): their row at 100K less that phase."""
     published = _released_tasks()[task]
     n = sum(step <= 100_000 for step in published["curve"]["steps"])
+    shift = int(RANDOM_AGENT_STEPS * published["action_repeat"])
+    steps, returns = published["curve"]["steps"], published["curve"]["returns"]
+    at = np.array(returns[steps.index(100_000 - shift)])
     return {"source": str(SLAC_RELEASED.relative_to(RES.parent)),
             **{k: published[k] for k in ("action_repeat", "decoder_var", "100k", "100k_by_decoder_var")},
-            "curve": {k: v[:n] for k, v in published["curve"].items()}}
+            "curve": {k: v[:n] for k, v in published["curve"].items()},
+            "if_x_leaves_out_random_phase": {
+                "random_phase_env_steps": shift, "their_row": 100_000 - shift,
+                "at_100k_env_steps_in_all": {"mean": round(float(at.mean()), 1),
+                                             "std": round(float(at.std(ddof=1)), 1)}}}
 
 
 def summarize(rec: dict) -> dict:
@@ -225,7 +237,7 @@ def plot(s: dict, png: Path) -> None:
         m, sd = t["drq_published_100k"]
         ax.errorbar([100], [m], yerr=[sd], fmt="o", color="black", capsize=4, label="DrQ published, 100K")
         if "slac_released" in t:
-            released_curve(ax, t["slac_released"])
+            released_curve(ax, t["slac_released"], shifted="x_axis" not in t.get("slac", {}))
         if "slac_published_100k" in t:
             m, sd = t["slac_published_100k"]
             ax.errorbar([101.5], [m], yerr=[sd], fmt="s", color="tab:purple", capsize=4,
@@ -238,14 +250,23 @@ def plot(s: dict, png: Path) -> None:
     fig.savefig(png, dpi=120)
 
 
-def released_curve(ax, ref: dict) -> None:
-    """The SLAC authors' 10 trials to 100K (mean ± sample std), dotted: their x axis is the policy's own steps."""
+def released_curve(ax, ref: dict, shifted: bool = True) -> None:
+    """The SLAC authors' 10 trials to 100K (mean ± sample std), dotted, at their x as written; `shifted` (a curve
+    of this project's on its own axis beside it): also dash-dotted at x + their random-action phase, the reading
+    in which their x leaves that phase out."""
     r = np.array(ref["curve"]["returns"])  # (steps to 100K, 10 trials)
     m, sd = r.mean(1), r.std(1, ddof=1)
     x = np.array(ref["curve"]["steps"]) / 1e3
     ax.plot(x, m, ":", color="tab:purple", label=f"SLAC authors' runs (10 trials, action repeat "
             f"{ref['action_repeat']:.0f}; 100K: {ref['100k']['mean']:.0f} ± {ref['100k']['std']:.0f})")
     ax.fill_between(x, m - sd, m + sd, color="tab:purple", alpha=0.07)
+    if shifted:
+        alt = ref["if_x_leaves_out_random_phase"]
+        k, at = alt["random_phase_env_steps"] / 1e3, alt["at_100k_env_steps_in_all"]
+        keep = x + k <= 100
+        ax.plot(x[keep] + k, m[keep], "-.", color="tab:purple", alpha=0.55, lw=1,
+                label=f"the same, x + their {k:.0f}K random-action env steps (if their x leaves them out; "
+                      f"100K: {at['mean']:.0f} ± {at['std']:.0f})")
     others = {v: r for v, r in ref["100k_by_decoder_var"].items() if float(v) != ref["decoder_var"]}
     for i, (v, r) in enumerate(others.items()):  # the variances their notebook did not pick, side by side at 100K
         ax.errorbar([103.5 + 0.9 * i], [r["mean"]], yerr=[r["std"]], fmt="x", color="tab:purple", alpha=0.45,
