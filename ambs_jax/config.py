@@ -19,6 +19,7 @@ PSES_EMBEDDINGS = ("actor", "critic")  # what the PSE loss embeds and trains (Le
 C_MODES = ("learned", "fixed", "dbc")
 CONV_DTYPES = ("float32", "bfloat16")
 CONV_IMPLS = ("xla", "pallas", "pallas_first")
+SLAC_UPDATE_ORDERS = ("paper", "released")  # LearnerConfig.slac_update_order
 UPDATE_SCHEDULES = ("auto", "cond", "host", "mask")  # how the update's every-k schedule compiles (learner.SCHEDULES)
 
 
@@ -160,6 +161,11 @@ class LearnerConfig:
     as the paper's model pre-training (100,000 steps on the random-action data) before the actor-critic starts;
     with --catchup-updates at least this many, all of it happens after the seed phase. 0: none (every update
     trains everything)"""
+    slac_update_order: str = "paper"
+    """"paper": the model step, then the critic and the actor on latents of the updated model, the actor on the
+    updated critic (the paper's Algorithm 1); "released": the SLAC authors' code, every loss from the state before
+    the update (their one gradient tape), i.e. latents of the model before its step and the actor on the critic
+    before its step"""
 
     @property
     def embedding_dim(self) -> int:
@@ -224,6 +230,9 @@ class LearnerConfig:
             raise ValueError(f"slac_sequence_length={self.slac_sequence_length} must be >= 2")
         if self.slac_image_size < 16 or self.slac_image_size % 16:
             raise ValueError(f"slac_image_size={self.slac_image_size} must be a multiple of 16 (four stride-2 convs)")
+        if self.slac_update_order not in SLAC_UPDATE_ORDERS:
+            raise ValueError(f"slac_update_order={self.slac_update_order!r}: one of {SLAC_UPDATE_ORDERS} "
+                             "(--slac-update-order)")
         if not self.slac_decoder_std > 0.0:
             raise ValueError(f"slac_decoder_std={self.slac_decoder_std} must be > 0 (--slac-decoder-std)")
 

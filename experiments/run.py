@@ -78,7 +78,7 @@ def _task_flags(a, d) -> None:
 
 
 def _agent_flags(a, d) -> None:
-    from ambs_jax.config import CONV_IMPLS
+    from ambs_jax.config import CONV_IMPLS, SLAC_UPDATE_ORDERS
 
     a("--agent", choices=["ambs", "sac", "drq", "dbc", "dbc_drq", "drq_pses", "slac"],
       help="ambs (default) | sac (pixels, no aug, no representation loss) | drq (augmented critic) | dbc "
@@ -98,6 +98,10 @@ def _agent_flags(a, d) -> None:
       help="slac: the std of the decoder's Gaussian pixel likelihood (default sqrt(0.1) = 0.316, variance 0.1, "
            "the paper's; the SLAC authors' released runs also used variances 0.004 / 0.01 / 0.04 / 0.4, i.e. "
            "std 0.063 / 0.1 / 0.2 / 0.632: docs/SLAC.md)")
+    a("--slac-update-order", choices=list(SLAC_UPDATE_ORDERS),
+      help="slac: paper (default: the model step, then critic and actor on the updated model's latents, the actor "
+           "on the updated critic) or released (the SLAC authors' code: every loss from the state before the "
+           "update, one gradient tape; docs/SLAC.md)")
     a("--init-encoder", metavar="RUN_OR_CHECKPOINT",
       help="initialise the conv trunk from another run (transfer, e.g. a walker_walk run for walker_run)")
     a("--freeze-conv", dest="freeze_conv", action="store_true", help="keep the conv trunk fixed (with --init-encoder)")

@@ -49,3 +49,6 @@ def test_slac_decoder_std_is_a_flag_and_a_bad_one_is_refused_naming_it(capsys):
     assert run.main(["--agent", "slac", "--slac-decoder-std", "0", "--log-dir", "/nonexistent/never"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--slac-decoder-std" in err[0] and "must be > 0" in err[0]
+    assert run.config_from_args({"agent": "slac", "slac_update_order": "released"}).learner.slac_update_order == \
+        "released"
+    assert run.config_from_args({"agent": "slac"}).learner.slac_update_order == "paper"

@@ -214,6 +214,28 @@ def test_pretrain_updates_train_the_model_alone_then_everything(tiny):
         dataclasses.replace(cfg, slac_pretrain_updates=-1).validate()
 
 
+def test_the_released_order_reads_the_state_before_the_update(tiny):
+    """slac_update_order "released" (the authors' one gradient tape): the model step is the paper order's (the same
+    model after it); the critic's and actor's metrics are critic_step's and actor_step's on latents of the model
+    BEFORE its step, the actor's on the critic before its step (stages run by hand from the state before the
+    update, with its keys). The paper order's actor-critic reads the updated model and critic: different numbers."""
+    cfg, s0 = tiny
+    b = windows(seed=5)
+    s_rel, m_rel = slac.update(jax.tree_util.tree_map(jnp.copy, s0).replace(
+        cfg=dataclasses.replace(cfg, slac_update_order="released")), b)
+    s_pap, m_pap = slac.update(jax.tree_util.tree_map(jnp.copy, s0), b)
+    assert same(host(s_rel.model), host(s_pap.model))
+    _, _, k_latent, k_critic, k_actor = jax.random.split(s0.rng, 5)  # as _update splits the state's key
+    lat = slac.latents(s0, slac.model_frames(b.frames, cfg.slac_image_size), b, k_latent)
+    ref = {**slac.critic_step(s0, lat, b, k_critic)[1], **slac.actor_step(s0, lat, b, k_actor)[1]}
+    for k in ("critic_loss", "q1", "q2", "target_q", "actor_loss", "entropy"):
+        np.testing.assert_allclose(float(m_rel[k]), float(ref[k]), rtol=1e-6, err_msg=k)
+    for k in ("q1", "actor_loss"):  # the paper order: ~1e-3 away after one update
+        assert not np.isclose(float(m_pap[k]), float(ref[k]), rtol=1e-4), k
+    with pytest.raises(ValueError, match="--slac-update-order"):
+        dataclasses.replace(cfg, slac_update_order="tape").validate()
+
+
 def test_the_update_has_no_loop_on_the_gpu(tiny):
     """The filter's 8-step scan is unrolled, so the update lowered for CUDA (exported here on the CPU) has no while
     loop: each iteration of one made the host read its predicate back (the SLAC profile's ~2.5 ms gap an update,

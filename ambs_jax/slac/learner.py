@@ -17,6 +17,8 @@ repeated per task (cheetah_run 4, walker_walk 2, ball_in_cup_catch 4, finger_spi
                the target entropy -|A|
     5. target  target_step: Q' <- Q' + tau (Q - Q')
 (Indices 1-based as in the paper: z_L is the latent of the window's last-but-one frame x_L.)
+That is the paper's order (slac_update_order "paper"); "released" is the authors' code's, every loss from the
+state before the update: 2 reads the model from before 1, and 4 the critic from before 3.
 """
 from __future__ import annotations
 
@@ -237,44 +239,52 @@ def target_step(state: TrainState) -> TrainState:
                                                               state.critic))
 
 
-def _actor_critic(state: TrainState, frames, batch: Sequences, keys) -> tuple[TrainState, dict]:
-    """Critic, actor + temperature and the soft target, on latents of the (already updated) model."""
+def _actor_critic(state: TrainState, frames, batch: Sequences, keys, lat_model) -> tuple[TrainState, dict]:
+    """Critic, actor + temperature and the soft target, on latents of `lat_model` (the updated model, or under
+    slac_update_order "released" the model before its step). "released" also gives the actor and temperature the
+    critic from before the critic step, as the authors' one gradient tape does."""
     k_latent, k_critic, k_actor = keys
-    lat = latents(state, frames, batch, k_latent)
-    state, c_metrics = critic_step(state, lat, batch, k_critic)
-    state, a_metrics = actor_step(state, lat, batch, k_actor)
+    lat = latents(state.replace(model=lat_model), frames, batch, k_latent)
+    after_critic, c_metrics = critic_step(state, lat, batch, k_critic)
+    if state.cfg.slac_update_order == "released":
+        after_actor, a_metrics = actor_step(state, lat, batch, k_actor)
+        state = after_critic.replace(**{f: getattr(after_actor, f) for f in ACTOR_FIELDS})
+    else:
+        state, a_metrics = actor_step(after_critic, lat, batch, k_actor)
     return target_step(state), {**c_metrics, **a_metrics, "model_pretraining": jnp.float32(0.0)}
 
 
-def _model_only(state: TrainState, frames, batch: Sequences, keys) -> tuple[TrainState, dict]:
+ACTOR_FIELDS = ("actor", "actor_opt", "log_alpha", "alpha_opt")  # what actor_step changes
+
+
+def _model_only(state: TrainState, frames, batch: Sequences, keys, lat_model) -> tuple[TrainState, dict]:
     """A pre-training update's rest: nothing. Its actor-critic metrics read 0 and `model_pretraining` 1."""
-    shapes = jax.eval_shape(_actor_critic, state, frames, batch, keys)[1]
+    shapes = jax.eval_shape(_actor_critic, state, frames, batch, keys, lat_model)[1]
     return state, {**jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes),
                    "model_pretraining": jnp.float32(1.0)}
 
 
-def _masked_pretraining(state: TrainState, frames, batch: Sequences, keys):
+def _masked_pretraining(state: TrainState, *args):
     """The actor-critic always computed, its result kept only after pre-training (jnp.where): no branch."""
     pre = state.step < state.cfg.slac_pretrain_updates
-    new, m_new = _actor_critic(state, frames, batch, keys)
-    old, m_old = _model_only(state, frames, batch, keys)
+    new, m_new = _actor_critic(state, *args)
+    old, m_old = _model_only(state, *args)
     pick = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(pre, x, y), a, b)  # noqa: E731
     return pick(old, new), pick(m_old, m_new)
 
 
-def _rest(due, state: TrainState, frames, batch: Sequences, keys):
-    """The update after its model step. `due` (static): True = the actor-critic, False = nothing (pre-training),
-    both as the host chose (`due_at`); "mask"; None = a lax.cond on state.step. Without pre-training every `due`
-    is the actor-critic: the program has no branch."""
+def _rest(due, state: TrainState, *args):
+    """The update after its model step; `args` = (frames, batch, keys, the latents' model). `due` (static): True =
+    the actor-critic, False = nothing (pre-training), both as the host chose (`due_at`); "mask"; None = a lax.cond
+    on state.step. Without pre-training every `due` is the actor-critic: the program has no branch."""
     cfg = state.cfg
     if due is True or not cfg.slac_pretrain_updates:
-        return _actor_critic(state, frames, batch, keys)
+        return _actor_critic(state, *args)
     if due is False:
-        return _model_only(state, frames, batch, keys)
+        return _model_only(state, *args)
     if due == "mask":
-        return _masked_pretraining(state, frames, batch, keys)
-    return jax.lax.cond(state.step < cfg.slac_pretrain_updates, _model_only, _actor_critic, state, frames, batch,
-                        keys)
+        return _masked_pretraining(state, *args)
+    return jax.lax.cond(state.step < cfg.slac_pretrain_updates, _model_only, _actor_critic, state, *args)
 
 
 def _update(state: TrainState, batch: Sequences, schedule_step=None, due=None, pse=None):
@@ -292,8 +302,10 @@ def _update(state: TrainState, batch: Sequences, schedule_step=None, due=None, p
     chex.assert_type([batch.frames, batch.action, batch.reward], [jnp.uint8, jnp.float32, jnp.float32])
     rng, k_model, *keys = jax.random.split(state.rng, 5)
     frames = model_frames(batch.frames, cfg.slac_image_size)
+    before = state.model
     state, m_metrics = model_step(state, frames, batch, k_model)
-    state, ac_metrics = _rest(due, state, frames, batch, tuple(keys))
+    lat_model = before if cfg.slac_update_order == "released" else state.model
+    state, ac_metrics = _rest(due, state, frames, batch, tuple(keys), lat_model)
     metrics = {**m_metrics, **ac_metrics, "alpha": jnp.exp(state.log_alpha), "batch_reward": jnp.mean(batch.reward)}
     return state.replace(step=state.step + 1, rng=rng), metrics
 
