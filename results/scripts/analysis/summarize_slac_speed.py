@@ -138,7 +138,7 @@ def plot_profiles(profiles: dict, ax) -> None:
         p = profiles[side]
         ax.bar(i, p["wall_ms_unprofiled"], width=0.6, color="tab:gray" if side == "before" else "tab:blue",
                label="wall (unprofiled)" if i == 0 else None)
-        ax.bar(i, p["busy_ms"], width=0.3, color="tab:green", label="GPU busy (profiled)" if i == 0 else None)
+        ax.bar(i, p["busy_ms"], width=0.3, color="tab:green", label="device busy (profiled)" if i == 0 else None)
         ax.text(i, p["wall_ms_unprofiled"] + 0.1, f"{p['wall_ms_unprofiled']:.2f}", ha="center", fontsize=8)
     ax.set_xticks(range(len(sides)), [f"{s}\n{profiles[s]['commit']}, {profiles[s]['schedule']}" for s in sides],
                   fontsize=7)
