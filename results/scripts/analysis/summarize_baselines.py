@@ -107,7 +107,10 @@ SESSIONS = {
                 "earlier run of each configuration"),
 }
 AGENTS = ("slac", "drq_pses")  # a session's default (a record's "task_agents" names them per task)
-KNOWN = AGENTS + ("drq",)  # drq: DrQ run alongside, the same-settings reference (PAIRS sessions only)
+# drq: DrQ run alongside, the same-settings reference; slac_authors_order: SLAC with --slac-update-order released
+# (PAIRS only; "slac_released" is the SLAC authors' own runs' key)
+KNOWN = AGENTS + ("drq", "slac_authors_order")
+SLAC_AGENTS = ("slac", "slac_authors_order")
 DRQ_PUBLISHED_100K = {"cartpole_swingup": (759, 92), "cheetah_run": (344, 67)}  # Yarats et al. 2021, Table 1
 # SLAC with one update per agent step ("SLACv1"), as reported in CURL's Table 1 (Laskin et al. 2020), 100K env
 # steps
@@ -152,12 +155,12 @@ def _released_tasks() -> dict:
     return json.loads(SLAC_RELEASED.read_text())["tasks"]
 
 
-def slac_released(task: str) -> dict:
-    """The SLAC authors' runs of `task` (slac_released.json), their curve cut to 100K (the file has 500K), and
-    what they read at 100K of all env steps if their x axis leaves out their random-action phase (RANDOM_AGENT_STEPS
-    at their action repeat): their row at 100K less that phase."""
+def slac_released(task: str, upto: int = 100_000) -> dict:
+    """The SLAC authors' runs of `task` (slac_released.json), their curve cut at `upto` env steps (the runs' last
+    step, at least 100K; the file has 500K), and what they read at 100K of all env steps if their x axis leaves out
+    their random-action phase (RANDOM_AGENT_STEPS at their action repeat): their row at 100K less that phase."""
     published = _released_tasks()[task]
-    n = sum(step <= 100_000 for step in published["curve"]["steps"])
+    n = sum(step <= upto for step in published["curve"]["steps"])
     shift = int(RANDOM_AGENT_STEPS * published["action_repeat"])
     steps, returns = published["curve"]["steps"], published["curve"]["returns"]
     at = np.array(returns[steps.index(100_000 - shift)])
@@ -187,7 +190,7 @@ def summarize(rec: dict) -> dict:
             c = seeds_curve(raw / run, *more)
             if more:
                 c["merged_from"] = [str(m.relative_to(RES.parent)) for m in more]
-            if agent == "slac" and task in rec.get("seed_phase", {}):
+            if agent in SLAC_AGENTS and task in rec.get("seed_phase", {}):
                 c = on_authors_axis(c, rec["seed_phase"][task])
             last = c["returns"][-1]
             t[agent] = {**c, "last_step": c["steps"][-1], "last_mean": float(np.mean(last)),
@@ -205,10 +208,12 @@ def summarize(rec: dict) -> dict:
             label, ref = REFERENCES[task]
             t["reference"] = {"label": label, **seeds_curve(ref)}
         t["drq_published_100k"] = DRQ_PUBLISHED_100K[task]
-        if "slac" in agents and task in SLAC_PUBLISHED_100K:
+        has_slac = any(a in SLAC_AGENTS for a in agents)
+        if has_slac and task in SLAC_PUBLISHED_100K:
             t["slac_published_100k"] = SLAC_PUBLISHED_100K[task]
-        if "slac" in agents:
-            t["slac_released"] = slac_released(task)
+        if has_slac:
+            upto = max([100_000] + [t[a]["last_step"] for a in SLAC_AGENTS if a in t])
+            t["slac_released"] = slac_released(task, upto)
             t["slac_label"] = rec.get("task_slac", {}).get(task, rec["slac"])  # a task's own SLAC settings
         out["tasks"][task] = t
     return out
@@ -218,7 +223,9 @@ def plot(s: dict, png: Path) -> None:
     n = len(s["tasks"])
     fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 5.6), squeeze=False)
     for ax, (task, t) in zip(axes[0], s["tasks"].items()):
-        lines = [x for x in (("slac", t.get("slac_label"), "tab:purple"), ("drq_pses", s["pses_label"], "tab:green"))
+        lines = [x for x in (("slac", t.get("slac_label"), "tab:purple"),
+                             ("slac_authors_order", f"{t.get('slac_label')}, the authors' update order", "tab:pink"),
+                             ("drq_pses", s["pses_label"], "tab:green"))
                  if x[0] in t] + [("reference", t["reference"]["label"], "tab:gray")]
         lines += [("also", t["also"]["label"], "tab:olive")] if "also" in t else []
         for key, label, color in lines:
@@ -228,7 +235,7 @@ def plot(s: dict, png: Path) -> None:
             seeds = f"{n} seed{'s' if n != 1 else ''}"
             shifted = f", x less its {c['seed_phase_env_steps'] / 1e3:.0f}K-step seed phase" if "x_axis" in c else ""
             ax.plot(x, r.mean(1), color=color,
-                    label=f"{label}, {seeds}{shifted}" if key in ("slac", "drq_pses") else label)
+                    label=f"{label}, {seeds}{shifted}" if key in (*SLAC_AGENTS, "drq_pses") else label)
             ax.fill_between(x, r.mean(1) - r.std(1), r.mean(1) + r.std(1), color=color, alpha=0.2)
         if "drq_policy" in t:
             p = t["drq_policy"]
@@ -237,12 +244,15 @@ def plot(s: dict, png: Path) -> None:
         m, sd = t["drq_published_100k"]
         ax.errorbar([100], [m], yerr=[sd], fmt="o", color="black", capsize=4, label="DrQ published, 100K")
         if "slac_released" in t:
-            released_curve(ax, t["slac_released"], shifted="x_axis" not in t.get("slac", {}))
+            on_own_axis = all("x_axis" not in t[a] for a in SLAC_AGENTS if a in t)
+            released_curve(ax, t["slac_released"], shifted=on_own_axis)
         if "slac_published_100k" in t:
             m, sd = t["slac_published_100k"]
             ax.errorbar([101.5], [m], yerr=[sd], fmt="s", color="tab:purple", capsize=4,
                         label="SLAC published (CURL's Table 1), 100K")
-        ax.set(title=f"{task} (clean background)", xlabel="env steps (K)", ylabel="eval return", xlim=(0, 108))
+        last = max(c["steps"][-1] for c in (t[k] for k, _, _ in lines)) / 1e3
+        ax.set(title=f"{task} (clean background)", xlabel="env steps (K)", ylabel="eval return",
+               xlim=(0, max(100, last) + 8))
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))  # below: the curves stay visible
     cut = ", cut by the GPU budget" if s["cut"] else ""
     fig.suptitle(f"Issue 78 learning checks{cut} ({s['card']}, {s['date']})", fontsize=10)
@@ -263,7 +273,7 @@ def released_curve(ax, ref: dict, shifted: bool = True) -> None:
     if shifted:
         alt = ref["if_x_leaves_out_random_phase"]
         k, at = alt["random_phase_env_steps"] / 1e3, alt["at_100k_env_steps_in_all"]
-        keep = x + k <= 100
+        keep = x + k <= x[-1]  # their curve shifted, to where it is drawn unshifted
         ax.plot(x[keep] + k, m[keep], "-.", color="tab:purple", alpha=0.55, lw=1,
                 label=f"the same, x + their {k:.0f}K random-action env steps (if their x leaves them out; "
                       f"100K: {at['mean']:.0f} ± {at['std']:.0f})")

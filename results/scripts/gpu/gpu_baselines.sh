@@ -12,7 +12,8 @@
 # names none; "slac:cheetah_run:1:0 slac:cheetah_run:1:1": seeds 0 and 1 as two processes, runs named
 # cheetah_run-slac-seed0 and -seed1); SLAC_EXTRA adds flags to the SLAC runs (e.g.
 # "--catchup-updates 20000 --slac-pretrain-updates 20000"), PSES_EXTRA to the DrQ + PSEs runs (e.g.
-# "--pses-embedding critic --no-representation-trunk-grad"; not to the DrQ policy run). Agent drq (PAIRS only, e.g.
+# "--pses-embedding critic --no-representation-trunk-grad"; not to the DrQ policy run). Agent slac_authors_order (PAIRS
+# only) is SLAC with SLAC_EXTRA and --slac-update-order released, run <task>-slac_authors_order. Agent drq (PAIRS only, e.g.
 # "drq_pses:cheetah_run drq:cheetah_run") runs DrQ itself alongside as the same-settings reference, DRQ_EXTRA its flags.
 # Stop runs with `stop`, never an inline `pkill -f "experiments.run --task"`: that pattern is in the device
 # call's own command line, so it kills the call's shell (session 66, as in session 62).
@@ -39,12 +40,15 @@ chain() {  # one detached chain: AGENT TASK STEPS SEEDS POLICY_STEPS [FIRST_SEED
   case $a in
     slac)  # SLAC's batch (docs/SLAC.md)
       echo "run $t $name $steps --agent slac --batch-size 256 --seeds $seeds $first ${SLAC_EXTRA:-}";;
+    slac_authors_order)  # the same with the SLAC authors' code's update order (one tape), beside a slac chain
+      echo "run $t $name $steps --agent slac --batch-size 256 --seeds $seeds $first ${SLAC_EXTRA:-}" \
+           "--slac-update-order released";;
     drq_pses)
       echo "run $t ${t}-drq_policy $psteps --agent drq && run $t ${t}-drq_pses $steps --agent drq_pses" \
            "--seeds $seeds --pses-policy $DIAG_ROOT/${t}-drq_policy ${PSES_EXTRA:-}";;
     drq)  # DrQ itself in the same settings: the reference DrQ + PSEs is compared with
       echo "run $t $name $steps --agent drq --seeds $seeds $first ${DRQ_EXTRA:-}";;
-    *) echo "[baselines] unknown agent $a (slac, drq_pses, drq)" >&2; return 2;;
+    *) echo "[baselines] unknown agent $a (slac, slac_authors_order, drq_pses, drq)" >&2; return 2;;
   esac
 }
 chains() {  # the commands, one detached chain a line: PAIRS ("slac:cartpole_swingup drq_pses:cheetah_run") if
