@@ -539,17 +539,19 @@ def test_windows_match_a_brute_force_reference(stride):
 # end to end (slow: a training run, the benchmark)
 # ----------------------------------------------------------------------------------------------------------
 def test_slac_training_run_end_to_end(tmp_path):
-    """A run under the host schedule with 25 pre-training updates: the catch-up's 20 at agent step 20, then 5 of
-    the per-step ones (the loop counts updates, not agent steps, for SLAC's switch)."""
-    lc = agent_config("slac", slac_pretrain_updates=25, **TINY)
+    """A run under the host schedule with 45 pre-training updates, stopped at 80 env steps and resumed: the
+    catch-up's 20 at agent step 20 and 19 per-step ones before the stop, 6 more after it (the loop counts updates,
+    not agent steps, for SLAC's switch, from the restored state's step)."""
+    lc = agent_config("slac", slac_pretrain_updates=45, **TINY)
     cfg = RunConfig(task="synthetic", seed=0, env_steps=120, seed_steps=20, batch_size=4, eval_every=40,
                     eval_episodes=1, checkpoint_every=80, log_dir=str(tmp_path), run_name="slac",
                     episode_agent_steps=20, capacity=60, video=False, learner=lc)
-    d = training.train(cfg, progress=False, quiet=True, update_schedule="host")
+    d = training.train(cfg, progress=False, quiet=True, update_schedule="host", stop_after=80)
+    training.train(cfg, resume=d, progress=False, quiet=True, update_schedule="host")
     train = read_csv(d / "train.csv")
     np.testing.assert_array_equal(train["env_step"], [40, 80, 120])
     assert train["n_updates"][0] == 0 and train["n_updates"][1] == 20 + 19  # catch-up 20 at step 20, then 1 a step
-    np.testing.assert_allclose(train["model_pretraining"][1:], [25 / 39, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(train["model_pretraining"][1:], [1.0, 6 / 20], rtol=1e-6)
     for col in ("model_loss", "kl_z1", "critic_loss", "actor_loss", "alpha"):
         assert np.all(np.isfinite(train[col][1:])), col
     assert list(read_csv(d / "eval.csv")["env_step"]) == [0, 40, 80, 120]
