@@ -426,12 +426,22 @@ def due_at(cfg: LearnerConfig, schedule_step: int) -> tuple[bool, bool]:
     return step % cfg.actor_update_every == 0, step % cfg.target_update_every == 0
 
 
+def check_schedule(schedule: str) -> None:
+    """Refuse a name that is not one of SCHEDULES (the loop resolves "auto" first: steps.resolve_update_schedule)."""
+    if schedule not in SCHEDULES:
+        raise ValueError(f"unknown update schedule {schedule!r}; valid: {', '.join(SCHEDULES)}")
+
+
+def select_tree(run: jax.Array, new, old):
+    """`new` where the traced bool `run` holds, else `old`, leaf by leaf (jnp.where): a branch without a branch."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(run, a, b), new, old)
+
+
 def due_for(cfg: LearnerConfig, schedule: str, schedule_step: int, updates_done: int | None = None):
     """The static `due` argument of `update` at `schedule_step` under `schedule` (one of SCHEDULES): "cond" ->
     None (one program, a lax.cond on the traced step), "mask" -> "mask", "host" -> `due_at(cfg, schedule_step)`.
     `updates_done` (the updates so far, which SLAC's pre-training switch reads) is not read here."""
-    if schedule not in SCHEDULES:
-        raise ValueError(f"unknown update schedule {schedule!r}; valid: {', '.join(SCHEDULES)}")
+    check_schedule(schedule)
     if schedule == "host":
         return due_at(cfg, schedule_step)
     return None if schedule == "cond" else schedule
@@ -453,9 +463,8 @@ def _on_schedule(run: jax.Array, stage, fields, skip_metrics, state, views, batc
 def _masked(run: jax.Array, stage, fields, skip_metrics, state, views, batch, key):
     """`stage` always computed; `fields` and metrics selected by `run` (jnp.where): no branch, no read-back."""
     s, m = stage(state, views, batch, key)
-    pick = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(run, a, b), new, old)  # noqa: E731
-    parts = {f: pick(getattr(s, f), getattr(state, f)) for f in fields}
-    return state.replace(**parts), pick(m, skip_metrics)
+    parts = {f: select_tree(run, getattr(s, f), getattr(state, f)) for f in fields}
+    return state.replace(**parts), select_tree(run, m, skip_metrics)
 
 
 def _scheduled(due, run, stage, fields, skip_metrics, state, views, batch, key):

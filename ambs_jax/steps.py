@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ambs_jax import agents
 from ambs_jax.config import UPDATE_SCHEDULES
@@ -105,7 +104,7 @@ def make_step_fn(placement, seed_update: str, schedule: str = "auto", pse=None):
 
     def step(states, buffers, accs, schedule_step: int, batch_size: int):
         if not done:
-            done.append(int(np.asarray(jax.device_get(states.step)).ravel()[0]))
+            done.append(int(jax.device_get(states.step).ravel()[0]))
         due = agents.of(states).due_for(states.cfg, schedule, schedule_step, updates_done=done[0])
         out = jitted(states, buffers, accs, jnp.int32(schedule_step), batch_size=batch_size, due=due, **extra)
         done[0] += 1

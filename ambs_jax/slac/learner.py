@@ -32,13 +32,13 @@ import optax
 from flax import struct
 
 from ambs_jax import losses, replay
-from ambs_jax.config import UPDATE_SCHEDULES, LearnerConfig
+from ambs_jax.learner import check_schedule, select_tree
+from ambs_jax.config import LearnerConfig
 from ambs_jax.slac import elbo
 from ambs_jax.slac.model import MODEL_PARTS, Networks, make_networks
 from ambs_jax.types import Sequences
 
 Params = Any
-SCHEDULES = UPDATE_SCHEDULES[1:]  # cond, host, mask: as ambs_jax.learner.SCHEDULES
 
 
 def _adam(lr, cfg, b1=None):
@@ -267,10 +267,7 @@ def _model_only(state: TrainState, frames, batch: Sequences, keys, lat_model) ->
 def _masked_pretraining(state: TrainState, *args):
     """The actor-critic always computed, its result kept only after pre-training (jnp.where): no branch."""
     pre = state.step < state.cfg.slac_pretrain_updates
-    new, m_new = _actor_critic(state, *args)
-    old, m_old = _model_only(state, *args)
-    pick = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(pre, x, y), a, b)  # noqa: E731
-    return pick(old, new), pick(m_old, m_new)
+    return select_tree(pre, _model_only(state, *args), _actor_critic(state, *args))
 
 
 def _rest(due, state: TrainState, *args):
@@ -332,8 +329,7 @@ def due_for(cfg: LearnerConfig, schedule: str, schedule_step: int, updates_done:
     lax.cond on state.step: on a GPU the host reads its predicate back inside every update), "mask" -> "mask",
     "host" -> `due_at(cfg, updates_done)`, the updates done so far (state.step, which the host counts;
     `schedule_step`, the agent step, is not it: the pre-training updates are the catch-up's, all at one agent step)."""
-    if schedule not in SCHEDULES:
-        raise ValueError(f"unknown update schedule {schedule!r}; valid: {', '.join(SCHEDULES)}")
+    check_schedule(schedule)
     if not cfg.slac_pretrain_updates:
         return None
     if schedule == "host":
