@@ -8,11 +8,12 @@ steps is highest; this script applies that rule, keeps that variance's 10 trials
 results/reference/slac_released.json (sample std, ddof 1, as the notebook's seaborn "sd" band). Only numbers are
 taken from those files.
 
-Reading of the files' x axis: each trial's rows count 10 episodes every 10,000 env steps from 0, so the axis leaves
-out the random-action steps (10,000 agent steps in the released `train_eval` defaults) and counts the policy's own
-steps; this project's env steps count its seed phase. The files' `OriginalEnvironmentSteps` column is not one the
-released `train_eval` writes, so whether their first row comes before or after the model's pre-training is not on
-record. Besides the picked variance's curve, every variance's 100K mean and std are kept ("100k_by_decoder_var").
+Reading of the files' x axis: each trial's rows count 10 episodes every 10,000 env steps from 0, so either the axis
+leaves out the random-action steps (10,000 agent steps in the released `train_eval` defaults, 40 cheetah_run
+episodes) and counts the policy's own steps, or those runs had a random phase of at most 10 episodes; this
+project's env steps count its seed phase. The files' `OriginalEnvironmentSteps` column is not one the released
+`train_eval` writes, so neither that nor whether their first row comes before or after the model's pre-training is
+on record (docs/SLAC.md weighs both readings). Besides the picked variance's curve, every variance's 100K mean and std are kept ("100k_by_decoder_var").
 
     git clone https://github.com/alexlee-gk/slac /tmp/slac
     python results/scripts/analysis/slac_reference.py /tmp/slac/data/slac --commit "$(git -C /tmp/slac rev-parse HEAD)"
@@ -95,9 +96,9 @@ def main() -> None:
     doc = {"source": "github.com/alexlee-gk/slac, data/slac/dm_control_<task>_slac.csv (NeurIPS 2020 / arXiv v4 runs)",
            "commit": args.commit, "rule": "per task the decoder variance with the highest mean return over the rows "
            "below 500K env steps (the authors' data/dm_control_plot.ipynb); sample std (ddof 1) over its 10 trials",
-           "x_axis": "env steps of the policy's own collection: 10 episodes every 10,000 env steps from 0, so the "
-           "random-action steps are not counted (whether the first row precedes the model's pre-training is not on "
-           "record)",
+           "x_axis": "10 episodes every 10,000 env steps from 0: either the policy's own collection (the random-action "
+           "steps not counted) or all env steps with a random phase of at most 10 episodes, which is not on record; "
+           "whether the first row precedes the model's pre-training is not on record either",
            "command": "python results/scripts/analysis/slac_reference.py SLAC/data/slac --commit COMMIT",
            "tasks": tasks}
     args.out.parent.mkdir(parents=True, exist_ok=True)

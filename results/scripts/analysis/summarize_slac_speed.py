@@ -132,7 +132,7 @@ def plot(out: dict, png: Path) -> None:
 
 
 def plot_profiles(profiles: dict, ax) -> None:
-    """The pre-training update per profiled side: unprofiled wall ms, the GPU's busy ms inside it."""
+    """The pre-training update per profiled side: unprofiled wall ms, the device's busy ms inside it."""
     sides = list(profiles)
     for i, side in enumerate(sides):
         p = profiles[side]
