@@ -56,7 +56,7 @@ train_step = jax.jit(_train_step_seeds, donate_argnums=(0, 2), static_argnames=(
 train_step.__doc__ = ("train_step(states, buffers, accs, schedule_step, batch_size, due=None, pse=None) -> (states, "
                       "accs): all seeds; `due` (static) as learner.update's; `pse` drq_pses's trajectory pairs.")
 train_step_vmap = jax.jit(_train_step_seeds_vmap, donate_argnums=(0, 2), static_argnames=("batch_size", "due"))
-SEED_UPDATES = ("unroll", "vmap")
+SEED_UPDATES = ("unroll", "vmap")  # the first is the training loop's default (training.train's seed_update)
 
 
 def resolve_update_schedule(schedule: str) -> str:

@@ -40,6 +40,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ambs_jax import agents, learner, pses, replay  # noqa: E402
+from ambs_jax.steps import SEED_UPDATES  # noqa: E402
 from ambs_jax import config as _config  # noqa: E402
 from ambs_jax.config import CONV_IMPLS, LOSS_FORMS, LearnerConfig  # noqa: E402
 from ambs_jax.random_frames import uniform_bytes  # noqa: E402
@@ -124,10 +125,11 @@ def build_parser() -> argparse.ArgumentParser:
     a("--seeds", default="", help="comma-separated numbers of seeds N (e.g. 1,2,5,10): also time ONE vmapped "
                                   "update of N independent agents (as experiments.run --seeds N does) at the "
                                   "first batch size; reports seed-updates/s. Default: skip")
-    a("--seed-strategies", default="vmap", help="with --seeds: comma-separated of vmap (one batched update; "
-                                                "per-seed conv weights become grouped convolutions), map "
-                                                "(lax.map: the seeds' updates one after another in one call) "
-                                                "and unroll (n copies of the update in one program)")
+    a("--seed-strategies", default=SEED_UPDATES[0],
+      help=f"with --seeds: comma-separated of unroll (n copies of the update in one program: the training loop's "
+           f"way, and the default: {SEED_UPDATES[0]}), vmap (one batched update; per-seed conv weights become "
+           f"grouped convolutions: on an H200 2x slower a seed-update in float32, 14x in bfloat16, "
+           f"results/raw/h200_20261225_s82_benchmark/) and map (lax.map: the seeds' updates one after another)")
     a("--breakdown", action="store_true", help="also time the update's stages alone (augment: learner.make_views; "
                                                 "learner.critic_step, representation_step, actor_step, "
                                                 "target_step) at the first batch size: a per-stage profile")

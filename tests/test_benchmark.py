@@ -133,3 +133,14 @@ def test_git_commit_names_an_exported_tree_by_its_revision_file_never_by_the_enc
     (nested / "REVISION").write_text("525588e" + "0" * 33 + "\n")
     assert git_commit(str(nested)) == "525588e" + "0" * 33
     assert git_commit(str(tmp_path)) == head + "-dirty"
+
+
+def test_seed_strategy_default_is_the_training_loops():
+    """`--seeds N` alone times the seeds as the loop runs them (unrolled), not vmapped (grouped convolutions, which
+    the loop never runs: 2-14x slower a seed-update on an H200)."""
+    import inspect
+
+    from ambs_jax import training
+
+    ns = benchmark.resolve(benchmark.build_parser().parse_args(["--quick", "--seeds", "2"]))
+    assert ns.seed_strategies == [inspect.signature(training.train).parameters["seed_update"].default] == ["unroll"]

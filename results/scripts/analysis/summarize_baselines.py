@@ -10,7 +10,9 @@ session 76 (H100; cartpole_swingup, SLAC with 20,000 model pre-training updates,
 results/learning/baselines_slac_s76.{png,json}; session 78 (H200; SLAC on cartpole_swingup at action repeat 4, 1 seed,
 and DrQ + PSEs in the authors' form on cheetah_run, 3 seeds, at once) -> results/learning/baselines_s78.{png,json}; session 80 (H100; SLAC seeds 1-2 of
 session 78's cartpole_swingup and session 75's cheetah_run configurations, seed 0 merged from those runs) ->
-results/learning/baselines_slac_s80.{png,json}.
+results/learning/baselines_slac_s80.{png,json}; session 82 (H200; cheetah_run, SLAC with the SLAC authors' whole
+protocol: 10,000 random-action agent steps, 100,000 model pre-training updates, to 140K env steps, 1 seed) ->
+results/learning/baselines_slac_s82.{png,json}.
 A record's "merge" adds an earlier run's seeds of the same configuration to a run's (its JSON says which);
 "run_dirs" names a run's folder where it is not <task>-<agent> (gpu_baselines.sh's chains with a first seed:
 <task>-<agent>-seed<N>); "seed_phase" puts a SLAC curve on the SLAC authors' x axis. Each JSON
@@ -105,6 +107,14 @@ SESSIONS = {
                 '--slac-pretrain-updates 5000" bash results/scripts/gpu/gpu_baselines.sh start 100000 2 30000 540, '
                 "then gpu_baselines.sh wait 560, wait 280 (all runs ended); seeds 1-2, seed 0 merged from the "
                 "earlier run of each configuration"),
+    "baselines_slac_s82": dict(
+        raw=RES / "raw" / "h200_20261225_s82_baselines", card="NVIDIA H200", date="2026-12-25", commit="b40ee3e",
+        tasks=("cheetah_run",), agents=("slac",), cut=False,
+        run_dirs={"cheetah_run": {"slac": "cheetah_run-slac-seed0"}},
+        slac="SLAC (batch 256, the authors' protocol: 10K random agent steps, 100K pre-training updates)",
+        command='PAIRS="slac:cheetah_run:1:0" SLAC_EXTRA="--seed-steps 10000 --catchup-updates 100000 '
+                '--slac-pretrain-updates 100000" bash results/scripts/gpu/gpu_baselines.sh start 140000 1 30000 530, '
+                "then gpu_baselines.sh wait 540, wait 420 (the run ended)"),
 }
 AGENTS = ("slac", "drq_pses")  # a session's default (a record's "task_agents" names them per task)
 # drq: DrQ run alongside, the same-settings reference; slac_authors_order: SLAC with --slac-update-order released
@@ -195,6 +205,9 @@ def summarize(rec: dict) -> dict:
             last = c["returns"][-1]
             t[agent] = {**c, "last_step": c["steps"][-1], "last_mean": float(np.mean(last)),
                         "last_std": float(np.std(last))}
+            if c["steps"][-1] > 100_000 and 100_000 in c["steps"]:  # a longer run: its 100K too
+                at = c["returns"][c["steps"].index(100_000)]
+                t[agent]["at_100k"] = {"mean": float(np.mean(at)), "std": float(np.std(at))}
         if "drq_pses" in agents:  # the policy its pairs came from
             t["drq_policy"] = eval_curve(raw / f"{task}-drq_policy")
         if task in rec.get("also", {}):  # an earlier run of the same task to compare with
