@@ -293,6 +293,37 @@ def test_the_pretraining_schedules_give_equal_updates(tiny):
                 (runs["mask"][0].model, runs["mask"][0].critic, runs["mask"][0].actor))
 
 
+def _resized_shapes(jaxpr) -> list:
+    """The input shapes of jax.image.resize's calls (its jitted `_resize`) in a jaxpr, nested jaxprs included."""
+    from experiments.benchmark import sub_jaxprs
+
+    out = []
+    for e in jaxpr.eqns:
+        if "resize" in str(e.params.get("name", "")):
+            out.append(e.invars[0].aval.shape)
+        for j in sub_jaxprs(e):
+            out += _resized_shapes(j)
+    return out
+
+
+def test_the_hosts_pretraining_program_resizes_the_models_windows_alone(tiny):
+    """The pre-training update reads slac_model_batch_size of the batch's windows; the host's model-only program
+    resizes those alone (XLA does not narrow the resize to the slice it is read through: on the GPU the paper-size
+    pre-training update resized all 256 windows' frames, 2,304 of them, to use 288). The full update still resizes
+    every window once, and the two programs' results are the cond's to the bit (the test above)."""
+    cfg, s = tiny
+    cfg = dataclasses.replace(cfg, slac_pretrain_updates=2)
+    b, L, m = 4, cfg.slac_sequence_length, cfg.slac_model_batch_size
+
+    def resized(due):
+        jaxpr = jax.make_jaxpr(partial(slac._update, due=due))(s.replace(cfg=cfg), windows(b=b))
+        return _resized_shapes(jaxpr.jaxpr)
+
+    assert m < b
+    assert resized(False) == [(m, L + 1) + OBS[:2] + (3,)]
+    assert resized(True) == resized(None) == [(b, L + 1) + OBS[:2] + (3,)]
+
+
 def test_act_reads_the_history_and_the_history_rolls(tiny):
     cfg, s = tiny
     L = cfg.slac_sequence_length

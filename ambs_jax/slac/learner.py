@@ -258,8 +258,10 @@ ACTOR_FIELDS = ("actor", "actor_opt", "log_alpha", "alpha_opt")  # what actor_st
 
 
 def _model_only(state: TrainState, frames, batch: Sequences, keys, lat_model) -> tuple[TrainState, dict]:
-    """A pre-training update's rest: nothing. Its actor-critic metrics read 0 and `model_pretraining` 1."""
-    shapes = jax.eval_shape(_actor_critic, state, frames, batch, keys, lat_model)[1]
+    """A pre-training update's rest: nothing. Its actor-critic metrics read 0 and `model_pretraining` 1. `frames`
+    is not read (the host's pre-training program passes None: it resizes the model's windows alone)."""
+    spec = jax.eval_shape(partial(model_frames, size=state.cfg.slac_image_size), batch.frames)
+    shapes = jax.eval_shape(_actor_critic, state, spec, batch, keys, lat_model)[1]
     return state, {**jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes),
                    "model_pretraining": jnp.float32(1.0)}
 
@@ -298,13 +300,24 @@ def _update(state: TrainState, batch: Sequences, schedule_step=None, due=None, p
     chex.assert_shape(batch.action, (b, L, state.action_dim))
     chex.assert_type([batch.frames, batch.action, batch.reward], [jnp.uint8, jnp.float32, jnp.float32])
     rng, k_model, *keys = jax.random.split(state.rng, 5)
-    frames = model_frames(batch.frames, cfg.slac_image_size)
+    frames, model_in = _frames(cfg, batch, due)
     before = state.model
-    state, m_metrics = model_step(state, frames, batch, k_model)
+    state, m_metrics = model_step(state, model_in, batch, k_model)
     lat_model = before if cfg.slac_update_order == "released" else state.model
     state, ac_metrics = _rest(due, state, frames, batch, tuple(keys), lat_model)
     metrics = {**m_metrics, **ac_metrics, "alpha": jnp.exp(state.log_alpha), "batch_reward": jnp.mean(batch.reward)}
     return state.replace(step=state.step + 1, rng=rng), metrics
+
+
+def _frames(cfg: LearnerConfig, batch: Sequences, due):
+    """(every window's model frames, the model step's): the host's pre-training program (`due` False) resizes the
+    model's slac_model_batch_size windows alone and returns None for the rest, which it never reads; every other
+    program resizes all windows once and gives the model its first ones. A window's frames are resized alone, so
+    the model's inputs are the same either way."""
+    if due is False and cfg.slac_pretrain_updates:
+        return None, model_frames(batch.frames[:cfg.slac_model_batch_size], cfg.slac_image_size)
+    frames = model_frames(batch.frames, cfg.slac_image_size)
+    return frames, frames[:cfg.slac_model_batch_size]
 
 
 jitted_update = jax.jit(_update, donate_argnums=0, static_argnames="due")
