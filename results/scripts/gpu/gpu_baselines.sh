@@ -75,6 +75,7 @@ case $cmd in
     mkdir -p "$DIAG_ROOT"
     chains "$steps" "$seeds" "$psteps" "$@" | while read -r line; do
       setsid nohup bash -c "$line" > /dev/null 2>&1 < /dev/null &
+      echo $! >> "$DIAG_ROOT/pids"  # the chain's shell: gpu_diag.sh's wait follows it from its launch on
       echo "[baselines] $line"
     done
     bash "$here/gpu_diag.sh" wait "$wait_s";;

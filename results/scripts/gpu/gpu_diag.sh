@@ -41,11 +41,23 @@ snapshot() {
   (cd "$root" && tar czf "$OUT/diag.tgz" --exclude=checkpoints --exclude=tb --exclude=videos .)
   ls -la "$OUT"
 }
-wait_for() {  # until every launched process has ended or $1 seconds have passed
+running() {  # whether a launched run still goes: one of the PIDs `start` wrote to $root/pids (each its run's or
+  # chain's process, there from its launch on, so a wait right after the launch sees it before its python starts;
+  # session 82's start returned at once), else, where no start wrote any, an experiments.run process
+  local p
+  if [ -s "$root/pids" ]; then
+    for p in $(cat "$root/pids"); do
+      ps -o stat= -p "$p" 2>/dev/null | grep -qv '^Z' && return 0  # alive, not a zombie left unreaped
+    done
+    return 1
+  fi
+  pgrep -f "experiments[.]run --task" > /dev/null
+}
+wait_for() {  # until every launched run has ended or $1 seconds have passed (checked every POLL_S, default 10)
   local end=$((SECONDS + $1))
   while [ $SECONDS -lt $end ]; do
-    pgrep -f "experiments.run --task" > /dev/null || { echo "[diag] all runs ended"; return 0; }
-    sleep 10
+    running || { echo "[diag] all runs ended"; return 0; }
+    sleep "${POLL_S:-10}"
   done
 }
 cmd=$1; shift
@@ -62,6 +74,7 @@ case $cmd in
       JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache/$v setsid nohup python -m experiments.run --task "${DIAG_TASK:-cheetah_run}" \
         --seeds "$seeds" --env-steps "$steps" --checkpoint-every 0 --no-video --log-dir "$root" --run-name "$v" \
         --no-progress $f > "$root/$v.log" 2>&1 < /dev/null &
+      echo $! >> "$root/pids"
       echo "[diag] $v: $f"
     done
     wait_for "$wait_s"; snapshot;;
