@@ -456,6 +456,47 @@ def test_strided_transposed_convs_are_nn_conv_transpose_with_a_strided_kernel_gr
     assert len(outs) == 4 and all(s[0] == 7 for s in outs), outs  # the four forwards; no kernel gradient
 
 
+def _dilated_conv_kernels(jaxpr) -> list:
+    """For each input-dilated convolution in a jaxpr (nested jaxprs included): the primitives that made its kernel,
+    nearest first (up to two producers back)."""
+    from experiments.benchmark import sub_jaxprs
+
+    made = {v: e for e in jaxpr.eqns for v in e.outvars}
+    out = []
+    for e in jaxpr.eqns:
+        if e.primitive.name == "conv_general_dilated" and tuple(e.params["lhs_dilation"]) != (1, 1):
+            chain, v = [], e.invars[1]
+            while v in made and len(chain) < 2:
+                chain.append(made[v].primitive.name)
+                v = made[v].invars[0]
+            out.append(tuple(chain))
+        for j in sub_jaxprs(e):
+            out += _dilated_conv_kernels(j)
+    return out
+
+
+def test_the_decoders_transposed_convs_take_a_reversed_kernel():
+    """XLA's GPU backend hands cuDNN an input-dilated convolution as a backward-data convolution (the stride's zeros
+    skipped) only when its kernel is a reverse op; otherwise it convolves the zero-stuffed input, 4x the work at
+    stride 2. The decoder's four transposed convolutions take `model.backward_data_kernel(kernel)`: reversed, behind
+    an optimization barrier, reversed back, so XLA cannot fold the two reverses away. Forward and gradients stay
+    nn.ConvTranspose's (the test above). Also in the whole update lowered for CUDA: every input-dilated
+    convolution's kernel is a reverse."""
+    cfg = agent_config("slac", **TINY)
+    dec, params = model.make_networks(cfg, A).decoder, slac.create(cfg, OBS, A, jax.random.PRNGKey(0)).model
+    z = jnp.zeros((7, TINY["slac_latent1_dim"] + TINY["slac_latent2_dim"]))
+    chains = _dilated_conv_kernels(jax.make_jaxpr(lambda p: dec.apply(p, z))(params["decoder"]).jaxpr)
+    assert chains == [("rev", "optimization_barrier")] * 4, chains
+    k = jnp.asarray(np.random.default_rng(0).normal(size=(3, 3, 2, 4)), jnp.float32)
+    assert np.array_equal(jax.jit(model.backward_data_kernel)(k), k)
+    s = slac.create(cfg, OBS, A, jax.random.PRNGKey(0))
+    text = jax.export.export(jax.jit(slac._update), platforms=["cuda"])(s, windows()).mlir_module()
+    convs = [line for line in text.splitlines() if "stablehlo.convolution" in line and "lhs_dilate = [2, 2]" in line]
+    reversed_ = {line.split(" = ")[0].strip() for line in text.splitlines() if "stablehlo.reverse" in line}
+    assert len(convs) >= 4, len(convs)
+    assert all(line.split("convolution(")[1].split(")")[0].split(", ")[1] in reversed_ for line in convs), convs
+
+
 def _conv_dtypes(fn, *args) -> list:
     """The result dtype of each convolution in fn's printed jaxpr (nested jaxprs included); a convolution's result
     has its operands' dtype."""

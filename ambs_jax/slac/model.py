@@ -119,8 +119,20 @@ def conv_transpose_same(x, kernel):
     input with the output's gradient, a window as large as the output; XLA's GPU backend runs that as a plain
     convolution, which cuDNN computes by FFT. Here it is the kernel gradient of a strided convolution (its window the
     kernel), the form XLA hands cuDNN as a backward-filter convolution. Kernels of 3 or more: there conv_transpose's
-    SAME padding is the strided SAME convolution's adjoint (tests/test_slac.py checks it)."""
-    return lax.conv_transpose(x, kernel, (2, 2), "SAME", dimension_numbers=_NHWC, transpose_kernel=False)
+    SAME padding is the strided SAME convolution's adjoint (tests/test_slac.py checks it). The forward's kernel is
+    `backward_data_kernel(kernel)`: the same values, in the form XLA hands cuDNN as a backward-data convolution."""
+    return lax.conv_transpose(x, backward_data_kernel(kernel), (2, 2), "SAME", dimension_numbers=_NHWC,
+                              transpose_kernel=False)
+
+
+def backward_data_kernel(kernel):
+    """`kernel`, spatially reversed twice with an optimization barrier between (so XLA cannot cancel the two).
+    XLA's GPU backend runs an input-dilated convolution as cuDNN's backward-data convolution, which skips the
+    dilation's zeros, only when its kernel is a reverse op. Otherwise it runs a forward convolution over the
+    zero-stuffed input, 4x the multiplications at stride 2. lax.conv_transpose with transpose_kernel=False passes
+    the kernel as it is, so the decoder's four transposed convolutions ran that way. The last one, with 3 output
+    channels, was probably the SLAC profile's costliest kernel (a 0.5 ms forward convolution)."""
+    return lax.rev(lax.optimization_barrier(lax.rev(kernel, (0, 1))), (0, 1))
 
 
 def _conv_transpose_fwd(x, kernel):
