@@ -122,9 +122,10 @@ def build_parser() -> argparse.ArgumentParser:
     a("--replay-batch", type=int, default=128, help="batch size of the timed replay.sample (default 128)")
     a("--replay-iters", type=int, default=None, help=f"calls per replay timing window (default "
                                                      f"{FULL['replay_iters']}; --quick {QUICK['replay_iters']})")
-    a("--seeds", default="", help="comma-separated numbers of seeds N (e.g. 1,2,5,10): also time ONE vmapped "
-                                  "update of N independent agents (as experiments.run --seeds N does) at the "
-                                  "first batch size; reports seed-updates/s. Default: skip")
+    a("--seeds", default="", help="comma-separated numbers of seeds N (e.g. 1,2,5,10): also time ONE call that "
+                                  "updates N independent agents (as experiments.run --seeds N does; "
+                                  "--seed-strategies says how) at the first batch size; reports seed-updates/s. "
+                                  "Default: skip")
     a("--seed-strategies", default=SEED_UPDATES[0],
       help=f"with --seeds: comma-separated of unroll (n copies of the update in one program: the training loop's "
            f"way, and the default: {SEED_UPDATES[0]}), vmap (one batched update; per-seed conv weights become "
