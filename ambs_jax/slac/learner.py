@@ -272,15 +272,20 @@ def _masked_pretraining(state: TrainState, *args):
     return select_tree(pre, _model_only(state, *args), _actor_critic(state, *args))
 
 
+def _model_only_program(cfg: LearnerConfig, due) -> bool:
+    """Whether `due` compiles the host's pre-training program (the model step alone): False, with pre-training on."""
+    return due is False and bool(cfg.slac_pretrain_updates)
+
+
 def _rest(due, state: TrainState, *args):
     """The update after its model step; `args` = (frames, batch, keys, the latents' model). `due` (static): True =
     the actor-critic, False = nothing (pre-training), both as the host chose (`due_at`); "mask"; None = a lax.cond
     on state.step. Without pre-training every `due` is the actor-critic: the program has no branch."""
     cfg = state.cfg
+    if _model_only_program(cfg, due):
+        return _model_only(state, *args)
     if due is True or not cfg.slac_pretrain_updates:
         return _actor_critic(state, *args)
-    if due is False:
-        return _model_only(state, *args)
     if due == "mask":
         return _masked_pretraining(state, *args)
     return jax.lax.cond(state.step < cfg.slac_pretrain_updates, _model_only, _actor_critic, state, *args)
@@ -314,7 +319,7 @@ def _frames(cfg: LearnerConfig, batch: Sequences, due):
     model's slac_model_batch_size windows alone and returns None for the rest, which it never reads; every other
     program resizes all windows once and gives the model its first ones. A window's frames are resized alone, so
     the model's inputs are the same either way."""
-    if due is False and cfg.slac_pretrain_updates:
+    if _model_only_program(cfg, due):
         return None, model_frames(batch.frames[:cfg.slac_model_batch_size], cfg.slac_image_size)
     frames = model_frames(batch.frames, cfg.slac_image_size)
     return frames, frames[:cfg.slac_model_batch_size]
