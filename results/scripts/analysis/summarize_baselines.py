@@ -274,10 +274,11 @@ def plot(s: dict, png: Path) -> None:
 
 
 def released_curve(ax, ref: dict, shifted: bool = True) -> None:
-    """The SLAC authors' 10 trials to 100K (mean ± sample std), dotted, at their x as written; `shifted` (a curve
+    """The SLAC authors' 10 trials to the runs' last step (at least 100K; mean ± sample std), dotted, at their x as
+    written; `shifted` (a curve
     of this project's on its own axis beside it): also dash-dotted at x + their random-action phase, the reading
     in which their x leaves that phase out."""
-    r = np.array(ref["curve"]["returns"])  # (steps to 100K, 10 trials)
+    r = np.array(ref["curve"]["returns"])  # (steps, 10 trials)
     m, sd = r.mean(1), r.std(1, ddof=1)
     x = np.array(ref["curve"]["steps"]) / 1e3
     ax.plot(x, m, ":", color="tab:purple", label=f"SLAC authors' runs (10 trials, action repeat "

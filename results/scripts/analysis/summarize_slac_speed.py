@@ -130,7 +130,6 @@ def plot(out: dict, png: Path) -> None:
     fig.savefig(png, dpi=120)
 
 
-
 def plot_profiles(profiles: dict, ax) -> None:
     """The pre-training update per profiled side: unprofiled wall ms, the device's busy ms inside it."""
     sides = list(profiles)
